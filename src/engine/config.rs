@@ -1,0 +1,130 @@
+//! Model configuration (read from the weights metadata) and per-call options.
+
+use super::error::WeightsError;
+use std::collections::HashMap;
+
+/// Architecture hyper-parameters, stored in the weights file's metadata (docs/weights.md).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ModelConfig {
+    /// Descriptor dimension D, also the network width.
+    pub descriptor_dim: usize,
+    /// Attention heads H (D % H == 0).
+    pub heads: usize,
+    /// Number of ICA (full self + cross attention) layers, L1.
+    pub ica_layers: usize,
+    /// Number of BCAS + MKACA layers, L2. 0 with a 3-channel encoder is SuperGlue.
+    pub bcas_layers: usize,
+    /// Hidden widths of the keypoint encoder MLP (input 2 or 3, output D).
+    pub encoder_channels: Vec<usize>,
+    /// Whether the encoder takes detection scores as a third input channel.
+    pub encoder_scores: bool,
+}
+
+impl ModelConfig {
+    pub fn head_dim(&self) -> usize {
+        self.descriptor_dim / self.heads
+    }
+
+    pub fn is_superglue(&self) -> bool {
+        self.bcas_layers == 0
+    }
+
+    pub(crate) fn from_metadata(meta: &HashMap<String, String>) -> Result<Self, WeightsError> {
+        fn get<'a>(
+            m: &'a HashMap<String, String>,
+            k: &'static str,
+        ) -> Result<&'a str, WeightsError> {
+            m.get(k)
+                .map(String::as_str)
+                .ok_or(WeightsError::MissingMetadata(k))
+        }
+        fn num(m: &HashMap<String, String>, k: &'static str) -> Result<usize, WeightsError> {
+            let v = get(m, k)?;
+            v.trim().parse().map_err(|_| WeightsError::BadMetadata {
+                key: k,
+                value: v.to_string(),
+            })
+        }
+        let enc = get(meta, "encoder_channels")?;
+        let encoder_channels = enc
+            .split(',')
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| s.trim().parse::<usize>())
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|_| WeightsError::BadMetadata {
+                key: "encoder_channels",
+                value: enc.into(),
+            })?;
+        let scores = get(meta, "encoder_scores")?;
+        let encoder_scores = match scores {
+            "true" => true,
+            "false" => false,
+            _ => {
+                return Err(WeightsError::BadMetadata {
+                    key: "encoder_scores",
+                    value: scores.into(),
+                })
+            }
+        };
+        let cfg = ModelConfig {
+            descriptor_dim: num(meta, "descriptor_dim")?,
+            heads: num(meta, "heads")?,
+            ica_layers: num(meta, "ica_layers")?,
+            bcas_layers: num(meta, "bcas_layers")?,
+            encoder_channels,
+            encoder_scores,
+        };
+        if cfg.descriptor_dim == 0 || cfg.heads == 0 || cfg.descriptor_dim % cfg.heads != 0 {
+            return Err(WeightsError::BadMetadata {
+                key: "heads",
+                value: format!("{} heads for D = {}", cfg.heads, cfg.descriptor_dim),
+            });
+        }
+        Ok(cfg)
+    }
+}
+
+/// Default sampling ratio at inference: 128 matchable keypoints per 2000.
+pub const DEFAULT_RATIO: f64 = 128.0 / 2000.0;
+
+/// Per-call options.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MatchOptions {
+    /// Keep a mutual match only when its score exceeds this (default 0.2).
+    pub threshold: f32,
+    /// Sinkhorn iterations (default 100).
+    pub sinkhorn_iters: usize,
+    /// Stop Sinkhorn early once every row marginal is within this relative error (0 disables).
+    pub sinkhorn_tol: f32,
+    /// Fraction of keypoints sampled as matchable per BCAS layer (default 128/2000).
+    pub ratio: f64,
+    /// Explicit number of sampled keypoints per image (overrides `ratio`).
+    pub k: Option<usize>,
+    /// Return the sampled indices of every BCAS layer.
+    pub return_indices: bool,
+    /// Keep intermediate features (for parity tests and debugging; allocates).
+    pub keep_intermediates: bool,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        MatchOptions {
+            threshold: 0.2,
+            sinkhorn_iters: 100,
+            sinkhorn_tol: 1e-5,
+            ratio: DEFAULT_RATIO,
+            k: None,
+            return_indices: false,
+            keep_intermediates: false,
+        }
+    }
+}
+
+/// k_I = clamp(round(ratio * n), 1, n); 0 for an empty image. Rounds half away from zero.
+pub fn num_samples(n: usize, ratio: f64, k: Option<usize>) -> usize {
+    if n == 0 {
+        return 0;
+    }
+    let k = k.unwrap_or_else(|| (ratio * n as f64 + 0.5).floor().max(0.0) as usize);
+    k.clamp(1, n)
+}

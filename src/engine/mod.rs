@@ -1,0 +1,460 @@
+//! The MaKeGNN CPU engine: pure, synchronous math (no async runtime, no transport types).
+//!
+//! One module per model stage, in forward order: [`encoder`], [`ica`] (built on [`attention`]),
+//! [`bcas`] (matchability prediction and sampling), [`mkaca`], [`matching`] (Sinkhorn). The
+//! forward pass follows `shared/design/MODEL.md`; `train/model.py` is its reference.
+//!
+//! Threading: every parallel loop splits work into chunks fixed by the problem size and runs on
+//! the *current* rayon pool, so outputs are bit-identical for any thread count. Callers choose
+//! the pool (`ThreadPool::install`).
+
+pub mod attention;
+pub mod bcas;
+pub mod config;
+pub mod encoder;
+pub mod error;
+pub mod ica;
+pub mod linalg;
+pub mod matching;
+pub mod mkaca;
+pub mod nn;
+pub mod simd;
+pub mod weights;
+
+pub use config::{num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO};
+pub use error::{EngineError, WeightsError};
+pub use matching::SinkhornKind;
+pub use weights::ModelInfo;
+
+use attention::{grow, AttnBufs};
+use bcas::{PredBufs, Predictor, SampleBufs};
+use encoder::Encoder;
+use ica::IcaLayer;
+use matching::{Matcher, SinkBufs};
+use mkaca::{MkacaBufs, MkacaLayer};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// One image's input. Slices are row-major: `keypoints` n x 2 (x, y pixels), `descriptors` n x D.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageInput<'a> {
+    pub keypoints: &'a [f32],
+    pub descriptors: &'a [f32],
+    pub scores: Option<&'a [f32]>,
+    pub width: f32,
+    pub height: f32,
+}
+
+impl ImageInput<'_> {
+    pub fn len(&self) -> usize {
+        self.keypoints.len() / 2
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+}
+
+/// Wall time spent per stage of one forward.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub encoder: Duration,
+    pub ica: Duration,
+    pub bcas: Duration,
+    pub mkaca: Duration,
+    pub matching: Duration,
+}
+
+/// Intermediate features, kept on request (parity tests, debugging).
+#[derive(Clone, Debug, Default)]
+pub struct Intermediates {
+    pub enc: [Vec<f32>; 2],
+    /// Features after each layer (ICA layers, then BCAS+MKACA layers).
+    pub layers: Vec<[Vec<f32>; 2]>,
+    /// gamma of every BCAS layer.
+    pub gammas: Vec<[Vec<f32>; 2]>,
+}
+
+/// What one forward returns.
+#[derive(Clone, Debug, Default)]
+pub struct MatchOutput {
+    /// For each keypoint of image A, the index of its match in B, or -1.
+    pub matches0: Vec<i32>,
+    pub matches1: Vec<i32>,
+    /// Match confidences (0 where unmatched).
+    pub scores0: Vec<f32>,
+    pub scores1: Vec<f32>,
+    /// Matchability: gamma of the last BCAS layer (SuperGlue config: 1 - P(dustbin)).
+    pub matchability0: Vec<f32>,
+    pub matchability1: Vec<f32>,
+    /// Sampled indices of every BCAS layer, when asked for.
+    pub sampled: Vec<[Vec<u32>; 2]>,
+    pub intermediates: Option<Intermediates>,
+    pub times: StageTimes,
+    pub sinkhorn_iterations: usize,
+    pub sinkhorn_log_domain: bool,
+}
+
+/// Reusable memory for forwards. Buffers grow to the largest request seen and are then reused,
+/// so a warm workspace makes no large allocation per call. One per worker.
+#[derive(Default, Debug)]
+pub struct Workspace {
+    p: [Vec<f32>; 2],
+    enc_in: Vec<f32>,
+    f: [Vec<f32>; 2],
+    t: [Vec<f32>; 2],
+    gamma: [Vec<f32>; 2],
+    fg: [Vec<f32>; 2],
+    idx: [Vec<u32>; 2],
+    attn: AttnBufs,
+    pred: PredBufs,
+    mk: MkacaBufs,
+    sample: SampleBufs,
+    sink: SinkBufs,
+}
+
+/// A loaded model: folded weights, ready to run. `Sync`: share one across workers.
+#[derive(Clone, Debug)]
+pub struct Model {
+    cfg: ModelConfig,
+    info: ModelInfo,
+    encoder: Encoder,
+    ica: Vec<IcaLayer>,
+    bcas: Vec<Predictor>,
+    mkaca: Vec<MkacaLayer>,
+    matcher: Matcher,
+}
+
+impl Model {
+    /// Load a weights file (docs/weights.md).
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, WeightsError> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| WeightsError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_bytes(&bytes)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightsError> {
+        let (cfg, info, mut t) = weights::parse(bytes)?;
+        let (dim, heads) = (cfg.descriptor_dim, cfg.heads);
+        let encoder = Encoder::load(&mut t, dim, &cfg.encoder_channels, cfg.encoder_scores)?;
+        let ica = (0..cfg.ica_layers)
+            .map(|l| IcaLayer::load(&mut t, l, dim, heads))
+            .collect::<Result<_, _>>()?;
+        let bcas = (0..cfg.bcas_layers)
+            .map(|l| Predictor::load(&mut t, l, dim))
+            .collect::<Result<_, _>>()?;
+        let mkaca = (0..cfg.bcas_layers)
+            .map(|l| MkacaLayer::load(&mut t, l, dim, heads))
+            .collect::<Result<_, _>>()?;
+        let matcher = Matcher::load(&mut t, dim)?;
+        t.finish()?;
+        Ok(Model {
+            cfg,
+            info,
+            encoder,
+            ica,
+            bcas,
+            mkaca,
+            matcher,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    /// Check one image's input against the model: lengths, finiteness, image bounds.
+    pub fn validate_image(&self, which: &str, img: &ImageInput) -> Result<(), EngineError> {
+        let dim = self.cfg.descriptor_dim;
+        let f = |name: &str| format!("{which}.{name}");
+        if !(img.width.is_finite() && img.height.is_finite() && img.width > 0.0 && img.height > 0.0)
+        {
+            return Err(EngineError::invalid(
+                f("image_size"),
+                format!(
+                    "width and height must be positive and finite, got {} x {}",
+                    img.width, img.height
+                ),
+            ));
+        }
+        if img.keypoints.len() % 2 != 0 {
+            return Err(EngineError::invalid(
+                f("keypoints"),
+                format!(
+                    "{} values is not a list of (x, y) pairs",
+                    img.keypoints.len()
+                ),
+            ));
+        }
+        let n = img.len();
+        if img.descriptors.len() != n * dim {
+            return Err(EngineError::invalid(
+                f("descriptors"),
+                format!(
+                    "{} values for {n} keypoints; the model needs {n} x {dim}",
+                    img.descriptors.len()
+                ),
+            ));
+        }
+        if let Some(s) = img.scores {
+            if s.len() != n {
+                return Err(EngineError::invalid(
+                    f("scores"),
+                    format!("{} scores for {n} keypoints", s.len()),
+                ));
+            }
+            if let Some(i) = s.iter().position(|v| !v.is_finite()) {
+                return Err(EngineError::invalid(
+                    f("scores"),
+                    format!("score {i} is not finite"),
+                ));
+            }
+        }
+        for (i, p) in img.keypoints.chunks_exact(2).enumerate() {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return Err(EngineError::invalid(
+                    f("keypoints"),
+                    format!("keypoint {i} is not finite"),
+                ));
+            }
+            if p[0] < 0.0 || p[1] < 0.0 || p[0] > img.width || p[1] > img.height {
+                return Err(EngineError::invalid(
+                    f("keypoints"),
+                    format!(
+                        "keypoint {i} ({}, {}) lies outside the {} x {} image",
+                        p[0], p[1], img.width, img.height
+                    ),
+                ));
+            }
+        }
+        if let Some(i) = img.descriptors.iter().position(|v| !v.is_finite()) {
+            return Err(EngineError::invalid(
+                f("descriptors"),
+                format!("value {i} (keypoint {}) is not finite", i / dim),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Check the options.
+    pub fn validate_options(&self, o: &MatchOptions) -> Result<(), EngineError> {
+        if !(o.threshold.is_finite() && (0.0..=1.0).contains(&o.threshold)) {
+            return Err(EngineError::invalid(
+                "options.threshold",
+                "must lie in [0, 1]",
+            ));
+        }
+        if o.sinkhorn_iters == 0 || o.sinkhorn_iters > 10_000 {
+            return Err(EngineError::invalid(
+                "options.sinkhorn_iterations",
+                "must lie in 1..=10000",
+            ));
+        }
+        if !(o.sinkhorn_tol.is_finite() && o.sinkhorn_tol >= 0.0) {
+            return Err(EngineError::invalid(
+                "options.sinkhorn_tolerance",
+                "must be finite and >= 0",
+            ));
+        }
+        if !(o.ratio.is_finite() && o.ratio > 0.0 && o.ratio <= 1.0) {
+            return Err(EngineError::invalid(
+                "options.sampling_ratio",
+                "must lie in (0, 1]",
+            ));
+        }
+        if o.k == Some(0) {
+            return Err(EngineError::invalid("options.k", "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// Multiply-adds x 2 of one forward (attention, projections, MLPs, Sinkhorn).
+    pub fn flops(&self, m: usize, n: usize, opts: &MatchOptions, iters_run: usize) -> f64 {
+        let k0 = num_samples(m, opts.ratio, opts.k);
+        let k1 = num_samples(n, opts.ratio, opts.k);
+        let d = self.cfg.descriptor_dim as f64;
+        let mut f = 0.0;
+        let enc: f64 = self
+            .encoder
+            .mlp
+            .layers
+            .iter()
+            .map(|l| 2.0 * (l.n_in * l.n_out) as f64)
+            .sum();
+        f += enc * (m + n) as f64;
+        f += self.ica.iter().map(|l| l.flops(m, n)).sum::<f64>();
+        f += self
+            .mkaca
+            .iter()
+            .map(|l| l.flops(m, n, k0, k1))
+            .sum::<f64>();
+        // predictor: 3D x D, D x 3D, D x D, D x 1 per point
+        f +=
+            self.bcas.len() as f64 * 2.0 * (m + n) as f64 * (3.0 * d * d + 3.0 * d * d + d * d + d);
+        f += self.matcher.flops(m, n, iters_run);
+        f
+    }
+
+    /// Run the model on one pair. Validates inputs first; never panics on bad input.
+    pub fn forward(
+        &self,
+        ws: &mut Workspace,
+        a: &ImageInput,
+        b: &ImageInput,
+        opts: &MatchOptions,
+    ) -> Result<MatchOutput, EngineError> {
+        self.validate_image("image0", a)?;
+        self.validate_image("image1", b)?;
+        self.validate_options(opts)?;
+        Ok(self.forward_unchecked(ws, a, b, opts, SinkhornKind::Scaling))
+    }
+
+    /// Forward with a chosen Sinkhorn implementation (inputs already validated).
+    pub fn forward_unchecked(
+        &self,
+        ws: &mut Workspace,
+        a: &ImageInput,
+        b: &ImageInput,
+        opts: &MatchOptions,
+        sinkhorn: SinkhornKind,
+    ) -> MatchOutput {
+        let (m, n) = (a.len(), b.len());
+        let dim = self.cfg.descriptor_dim;
+        let mut out = MatchOutput::default();
+        if m == 0 || n == 0 {
+            out.matches0 = vec![-1; m];
+            out.matches1 = vec![-1; n];
+            out.scores0 = vec![0.0; m];
+            out.scores1 = vec![0.0; n];
+            out.matchability0 = vec![0.0; m];
+            out.matchability1 = vec![0.0; n];
+            return out;
+        }
+        let mut inter = opts.keep_intermediates.then(Intermediates::default);
+        let ns = [m, n];
+        let imgs = [a, b];
+
+        // Encoder.
+        let t0 = Instant::now();
+        for s in 0..2 {
+            let p = grow(&mut ws.p[s], 2 * ns[s]);
+            encoder::normalize_keypoints(imgs[s].keypoints, imgs[s].width, imgs[s].height, p);
+            let inp = grow(&mut ws.enc_in, ns[s] * self.encoder.in_channels());
+            let f = grow(&mut ws.f[s], ns[s] * dim);
+            self.encoder
+                .forward(p, imgs[s].scores, imgs[s].descriptors, ns[s], inp, f);
+        }
+        let [f0, f1] = &mut ws.f;
+        let [t0b, t1b] = &mut ws.t;
+        let (f0, f1) = (&mut f0[..m * dim], &mut f1[..n * dim]);
+        let (tb0, tb1) = (grow(t0b, m * dim), grow(t1b, n * dim));
+        if let Some(it) = inter.as_mut() {
+            it.enc = [f0.to_vec(), f1.to_vec()];
+        }
+        out.times.encoder = t0.elapsed();
+
+        // ICA layers.
+        let t1 = Instant::now();
+        for layer in &self.ica {
+            layer.forward(f0, f1, m, n, tb0, tb1, &mut ws.attn);
+            if let Some(it) = inter.as_mut() {
+                it.layers.push([f0.to_vec(), f1.to_vec()]);
+            }
+        }
+        out.times.ica = t1.elapsed();
+
+        // BCAS + MKACA layers.
+        if !self.bcas.is_empty() {
+            let radius = [bcas::nms_radius(&ws.p[0], m), bcas::nms_radius(&ws.p[1], n)];
+            let ks = [
+                num_samples(m, opts.ratio, opts.k),
+                num_samples(n, opts.ratio, opts.k),
+            ];
+            let [g0, g1] = &mut ws.gamma;
+            let (g0, g1) = (grow(g0, m), grow(g1, n));
+            for (l, (pred, mk)) in self.bcas.iter().zip(&self.mkaca).enumerate() {
+                let tb = Instant::now();
+                let [fg0, fg1] = &mut ws.fg;
+                let (fg0, fg1) = (grow(fg0, dim), grow(fg1, dim));
+                bcas::weighted_pool(f0, m, dim, (l > 0).then_some(&*g0), fg0);
+                bcas::weighted_pool(f1, n, dim, (l > 0).then_some(&*g1), fg1);
+                pred.forward(f0, m, fg0, fg1, g0, &mut ws.pred);
+                pred.forward(f1, n, fg1, fg0, g1, &mut ws.pred);
+                bcas::sample(
+                    &ws.p[0],
+                    g0,
+                    radius[0],
+                    ks[0],
+                    &mut ws.idx[0],
+                    &mut ws.sample,
+                );
+                bcas::sample(
+                    &ws.p[1],
+                    g1,
+                    radius[1],
+                    ks[1],
+                    &mut ws.idx[1],
+                    &mut ws.sample,
+                );
+                if opts.return_indices {
+                    out.sampled.push([ws.idx[0].clone(), ws.idx[1].clone()]);
+                }
+                if let Some(it) = inter.as_mut() {
+                    it.gammas.push([g0.to_vec(), g1.to_vec()]);
+                }
+                out.times.bcas += tb.elapsed();
+                let tm = Instant::now();
+                mk.forward(
+                    [&mut *f0, &mut *f1],
+                    [m, n],
+                    [g0, g1],
+                    [&ws.idx[0], &ws.idx[1]],
+                    dim,
+                    &mut ws.mk,
+                    &mut ws.attn,
+                );
+                if let Some(it) = inter.as_mut() {
+                    it.layers.push([f0.to_vec(), f1.to_vec()]);
+                }
+                out.times.mkaca += tm.elapsed();
+            }
+        }
+
+        // Optimal matching.
+        let t3 = Instant::now();
+        let asg = self.matcher.forward(
+            f0,
+            m,
+            f1,
+            n,
+            opts.sinkhorn_iters,
+            opts.sinkhorn_tol,
+            opts.threshold,
+            sinkhorn,
+            &mut ws.sink,
+        );
+        out.times.matching = t3.elapsed();
+        if self.bcas.is_empty() {
+            out.matchability0 = asg.assigned0;
+            out.matchability1 = asg.assigned1;
+        } else {
+            out.matchability0 = ws.gamma[0][..m].to_vec();
+            out.matchability1 = ws.gamma[1][..n].to_vec();
+        }
+        out.matches0 = asg.matches0;
+        out.matches1 = asg.matches1;
+        out.scores0 = asg.scores0;
+        out.scores1 = asg.scores1;
+        out.sinkhorn_iterations = asg.iterations;
+        out.sinkhorn_log_domain = asg.log_domain;
+        out.intermediates = inter;
+        out
+    }
+}

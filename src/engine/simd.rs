@@ -1,0 +1,378 @@
+//! Vectorised element-wise kernels (exp, softmax pieces, dot/axpy) with run-time CPU-feature
+//! dispatch: AVX-512F, then AVX2+FMA, then portable scalar code. The binary is never built with
+//! `target-cpu=native`; the wide paths are chosen once per process from `cpuid`.
+//!
+//! All paths evaluate the same polynomial, so results differ across paths only by FMA rounding.
+
+use std::sync::OnceLock;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Scalar,
+}
+
+/// The instruction set the kernels use on this machine (detected once).
+pub fn isa() -> Isa {
+    static ISA: OnceLock<Isa> = OnceLock::new();
+    *ISA.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::env::var_os("MAKEGNN_FORCE_SCALAR").is_some() {
+                return Isa::Scalar;
+            }
+            if is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Scalar
+    })
+}
+
+// Cephes-style expf: x = n ln2 + r, |r| <= ln2/2, degree-5 minimax polynomial for e^r.
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const EXP_HI: f32 = 88.376_26;
+const EXP_LO: f32 = -87.336_55;
+const P0: f32 = 1.987_569_1e-4;
+const P1: f32 = 1.398_199_9e-3;
+const P2: f32 = 8.333_452e-3;
+const P3: f32 = 4.166_579_6e-2;
+const P4: f32 = 1.666_666_5e-1;
+const P5: f32 = 5.000_000_1e-1;
+
+/// Scalar version of the vector exp (same polynomial). Returns 0 below the f32 normal range.
+#[inline]
+pub fn exp_scalar(x: f32) -> f32 {
+    if x < EXP_LO {
+        return 0.0;
+    }
+    let x = x.min(EXP_HI);
+    let n = (x * LOG2E).round();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let r2 = r * r;
+    let p = ((((P0 * r + P1) * r + P2) * r + P3) * r + P4) * r + P5;
+    let y = p * r2 + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `x[i] = exp(x[i] - shift)`, returns the sum of the results (in f32, fixed lane order).
+pub fn exp_shift_sum(x: &mut [f32], shift: f32) -> f32 {
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::exp_shift_sum_avx512(x, shift) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::exp_shift_sum_avx2(x, shift) },
+        _ => {
+            let mut s = 0.0;
+            for v in x.iter_mut() {
+                *v = exp_scalar(*v - shift);
+                s += *v;
+            }
+            s
+        }
+    }
+}
+
+/// Maximum of a slice (-inf for an empty one). NaN-free input is assumed (validated upstream).
+pub fn max(x: &[f32]) -> f32 {
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::max_avx512(x) },
+        _ => x.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+    }
+}
+
+/// Dot product with a fixed accumulation order for a given length.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::dot_avx512(a, b) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::dot_avx2(a, b) },
+        _ => {
+            let mut acc = [0.0f32; 8];
+            let chunks = a.len() / 8;
+            for c in 0..chunks {
+                for l in 0..8 {
+                    acc[l] += a[c * 8 + l] * b[c * 8 + l];
+                }
+            }
+            let mut s: f32 = acc.iter().sum();
+            for i in chunks * 8..a.len() {
+                s += a[i] * b[i];
+            }
+            s
+        }
+    }
+}
+
+/// `y += alpha * x`.
+pub fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    debug_assert_eq!(x.len(), y.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::axpy_avx512(y, alpha, x) },
+        _ => {
+            for (yv, xv) in y.iter_mut().zip(x) {
+                *yv += alpha * *xv;
+            }
+        }
+    }
+}
+
+/// Fused Sinkhorn row step: returns `dot(k, b)`; then, once the caller knows the new row scale
+/// `a`, [`axpy`] accumulates `a * k` into the column sums.
+#[inline]
+pub fn row_dot(k: &[f32], b: &[f32]) -> f32 {
+    dot(k, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn exp512(x: __m512) -> __m512 {
+        let lo_mask = _mm512_cmp_ps_mask(x, _mm512_set1_ps(EXP_LO), _CMP_LT_OQ);
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(EXP_LO)),
+            _mm512_set1_ps(EXP_HI),
+        );
+        let n = _mm512_roundscale_ps(
+            _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
+            _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC,
+        );
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let r2 = _mm512_mul_ps(r, r);
+        let mut p = _mm512_fmadd_ps(_mm512_set1_ps(P0), r, _mm512_set1_ps(P1));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P2));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P3));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P4));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P5));
+        let y = _mm512_add_ps(_mm512_fmadd_ps(p, r2, r), _mm512_set1_ps(1.0));
+        let ni = _mm512_cvtps_epi32(n);
+        let pow = _mm512_slli_epi32::<23>(_mm512_add_epi32(ni, _mm512_set1_epi32(127)));
+        let y = _mm512_mul_ps(y, _mm512_castsi512_ps(pow));
+        _mm512_mask_mov_ps(y, lo_mask, _mm512_setzero_ps())
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_shift_sum_avx512(x: &mut [f32], shift: f32) -> f32 {
+        let n = x.len();
+        let sh = _mm512_set1_ps(shift);
+        let mut acc = _mm512_setzero_ps();
+        let mut i = 0;
+        let p = x.as_mut_ptr();
+        while i + 16 <= n {
+            let v = exp512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), sh));
+            _mm512_storeu_ps(p.add(i), v);
+            acc = _mm512_add_ps(acc, v);
+            i += 16;
+        }
+        if i < n {
+            let m: __mmask16 = ((1u32 << (n - i)) - 1) as __mmask16;
+            let v = _mm512_maskz_loadu_ps(m, p.add(i));
+            let v = exp512(_mm512_sub_ps(v, sh));
+            let v = _mm512_maskz_mov_ps(m, v);
+            _mm512_mask_storeu_ps(p.add(i), m, v);
+            acc = _mm512_add_ps(acc, v);
+        }
+        _mm512_reduce_add_ps(acc)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn max_avx512(x: &[f32]) -> f32 {
+        let n = x.len();
+        let p = x.as_ptr();
+        let mut acc = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut i = 0;
+        while i + 16 <= n {
+            acc = _mm512_max_ps(acc, _mm512_loadu_ps(p.add(i)));
+            i += 16;
+        }
+        let mut m = _mm512_reduce_max_ps(acc);
+        while i < n {
+            m = m.max(*p.add(i));
+            i += 1;
+        }
+        m
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len();
+        let (pa, pb) = (a.as_ptr(), b.as_ptr());
+        let mut a0 = _mm512_setzero_ps();
+        let mut a1 = _mm512_setzero_ps();
+        let mut i = 0;
+        while i + 32 <= n {
+            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)), a0);
+            a1 = _mm512_fmadd_ps(
+                _mm512_loadu_ps(pa.add(i + 16)),
+                _mm512_loadu_ps(pb.add(i + 16)),
+                a1,
+            );
+            i += 32;
+        }
+        while i + 16 <= n {
+            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)), a0);
+            i += 16;
+        }
+        if i < n {
+            let m: __mmask16 = ((1u32 << (n - i)) - 1) as __mmask16;
+            a1 = _mm512_fmadd_ps(
+                _mm512_maskz_loadu_ps(m, pa.add(i)),
+                _mm512_maskz_loadu_ps(m, pb.add(i)),
+                a1,
+            );
+        }
+        _mm512_reduce_add_ps(_mm512_add_ps(a0, a1))
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn axpy_avx512(y: &mut [f32], alpha: f32, x: &[f32]) {
+        let n = y.len();
+        let (py, px) = (y.as_mut_ptr(), x.as_ptr());
+        let al = _mm512_set1_ps(alpha);
+        let mut i = 0;
+        while i + 16 <= n {
+            let v = _mm512_fmadd_ps(al, _mm512_loadu_ps(px.add(i)), _mm512_loadu_ps(py.add(i)));
+            _mm512_storeu_ps(py.add(i), v);
+            i += 16;
+        }
+        if i < n {
+            let m: __mmask16 = ((1u32 << (n - i)) - 1) as __mmask16;
+            let v = _mm512_fmadd_ps(
+                al,
+                _mm512_maskz_loadu_ps(m, px.add(i)),
+                _mm512_maskz_loadu_ps(m, py.add(i)),
+            );
+            _mm512_mask_storeu_ps(py.add(i), m, v);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp256(x: __m256) -> __m256 {
+        let lo = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(EXP_LO));
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(EXP_LO)),
+            _mm256_set1_ps(EXP_HI),
+        );
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm256_mul_ps(x, _mm256_set1_ps(LOG2E)),
+        );
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let r2 = _mm256_mul_ps(r, r);
+        let mut p = _mm256_fmadd_ps(_mm256_set1_ps(P0), r, _mm256_set1_ps(P1));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(P2));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(P3));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(P4));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(P5));
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
+        let ni = _mm256_cvtps_epi32(n);
+        let pow = _mm256_slli_epi32::<23>(_mm256_add_epi32(ni, _mm256_set1_epi32(127)));
+        let y = _mm256_mul_ps(y, _mm256_castsi256_ps(pow));
+        _mm256_andnot_ps(lo, y)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_shift_sum_avx2(x: &mut [f32], shift: f32) -> f32 {
+        let n = x.len();
+        let sh = _mm256_set1_ps(shift);
+        let mut acc = _mm256_setzero_ps();
+        let p = x.as_mut_ptr();
+        let mut i = 0;
+        while i + 8 <= n {
+            let v = exp256(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), sh));
+            _mm256_storeu_ps(p.add(i), v);
+            acc = _mm256_add_ps(acc, v);
+            i += 8;
+        }
+        let mut lanes = [0.0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), acc);
+        let mut s: f32 = lanes.iter().sum();
+        while i < n {
+            let v = exp_scalar(*p.add(i) - shift);
+            *p.add(i) = v;
+            s += v;
+            i += 1;
+        }
+        s
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len();
+        let (pa, pb) = (a.as_ptr(), b.as_ptr());
+        let mut acc = _mm256_setzero_ps();
+        let mut i = 0;
+        while i + 8 <= n {
+            acc = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc);
+            i += 8;
+        }
+        let mut lanes = [0.0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), acc);
+        let mut s: f32 = lanes.iter().sum();
+        while i < n {
+            s += *pa.add(i) * *pb.add(i);
+            i += 1;
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm() {
+        let mut xs: Vec<f32> = (0..2000).map(|i| -90.0 + i as f32 * 0.089).collect();
+        let want: Vec<f32> = xs.iter().map(|x| x.exp()).collect();
+        let s = exp_shift_sum(&mut xs, 0.0);
+        let mut total = 0.0f64;
+        for (got, w) in xs.iter().zip(&want) {
+            total += *got as f64;
+            if *w > 1e-37 {
+                assert!(((got - w) / w).abs() < 3e-7, "{got} vs {w}");
+            } else {
+                assert!(got.abs() < 1e-36);
+            }
+        }
+        assert!(s.is_infinite() || ((s as f64 - total) / total).abs() < 1e-5);
+        let mut small: Vec<f32> = (0..100).map(|i| i as f32 * 0.05 - 2.0).collect();
+        let want_sum: f64 = small.iter().map(|x| (*x as f64).exp()).sum();
+        let got_sum = exp_shift_sum(&mut small, 0.0) as f64;
+        assert!(((got_sum - want_sum) / want_sum).abs() < 1e-5);
+        for x in [-10.0f32, -1.0, 0.0, 0.5, 3.0] {
+            assert!(((exp_scalar(x) - x.exp()) / x.exp()).abs() < 3e-7);
+        }
+    }
+
+    #[test]
+    fn dot_axpy_max_tails() {
+        for n in [0usize, 1, 7, 16, 17, 33, 100] {
+            let a: Vec<f32> = (0..n).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let b: Vec<f32> = (0..n).map(|i| 1.0 - i as f32 * 0.25).collect();
+            let want: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!((dot(&a, &b) - want).abs() <= 1e-3 * (1.0 + want.abs()));
+            let mut y = b.clone();
+            axpy(&mut y, 2.0, &a);
+            for i in 0..n {
+                assert_eq!(y[i], b[i] + 2.0 * a[i]);
+            }
+            let m = a.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            assert_eq!(max(&a), m);
+        }
+    }
+}

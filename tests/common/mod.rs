@@ -1,0 +1,98 @@
+//! Shared helpers of the integration tests: reading the parity fixtures.
+#![allow(dead_code)]
+
+use makegnn::engine::{MatchOptions, Model};
+use safetensors::tensor::{Dtype, SafeTensors};
+use std::path::PathBuf;
+
+pub fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests")
+        .join("fixtures")
+}
+
+pub fn load_model(name: &str) -> Model {
+    Model::load(fixture_dir().join(format!("{name}.safetensors"))).expect("fixture model loads")
+}
+
+/// The tensors of one `<model>_cases.safetensors` file.
+pub struct Cases {
+    bytes: Vec<u8>,
+    pub names: Vec<String>,
+}
+
+impl Cases {
+    pub fn load(model: &str) -> Cases {
+        let bytes = std::fs::read(fixture_dir().join(format!("{model}_cases.safetensors")))
+            .expect("cases file");
+        let (_, meta) = SafeTensors::read_metadata(&bytes).expect("metadata");
+        let cases = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("cases").cloned())
+            .expect("cases list");
+        let names: Vec<String> = serde_json::from_str(&cases).expect("cases json");
+        Cases { bytes, names }
+    }
+
+    fn st(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).expect("cases parse")
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        self.st().names().contains(&name)
+    }
+
+    pub fn f32s(&self, name: &str) -> Vec<f32> {
+        let st = self.st();
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("missing {name}"));
+        assert_eq!(t.dtype(), Dtype::F32, "{name}");
+        t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+
+    pub fn f64s(&self, name: &str) -> Vec<f64> {
+        let st = self.st();
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("missing {name}"));
+        assert_eq!(t.dtype(), Dtype::F64, "{name}");
+        t.data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+
+    pub fn i64s(&self, name: &str) -> Vec<i64> {
+        let st = self.st();
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("missing {name}"));
+        assert_eq!(t.dtype(), Dtype::I64, "{name}");
+        t.data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+
+    /// The options a case was generated with.
+    pub fn options(&self, case: &str) -> MatchOptions {
+        let o = self.f64s(&format!("{case}.opt"));
+        MatchOptions {
+            threshold: o[0] as f32,
+            sinkhorn_iters: o[1] as usize,
+            ratio: o[2],
+            k: if o[3] < 0.0 {
+                None
+            } else {
+                Some(o[3] as usize)
+            },
+            ..MatchOptions::default()
+        }
+    }
+
+    /// Inputs of a case: (keypoints, descriptors, scores, (w, h)) per image.
+    pub fn input(&self, case: &str, side: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>, (f32, f32)) {
+        let g = |k: &str| self.f32s(&format!("{case}.in.{k}{side}"));
+        let size = g("size");
+        (g("kpts"), g("desc"), g("scores"), (size[0], size[1]))
+    }
+}

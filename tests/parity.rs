@@ -1,0 +1,204 @@
+//! The Rust engine against the PyTorch reference (train/model.py) on committed fixtures
+//! (regenerate with `python train/make_fixtures.py`).
+
+mod common;
+
+use common::{load_model, Cases};
+use makegnn::engine::{ImageInput, MatchOptions, MatchOutput, Model, SinkhornKind, Workspace};
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want
+        .iter()
+        .fold(0.0f64, |m, v| m.max(v.abs() as f64))
+        .max(1e-6);
+    let diff = got
+        .iter()
+        .zip(want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs() as f64));
+    diff / scale
+}
+
+fn max_abs(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs() as f64))
+}
+
+fn run_case(
+    model: &Model,
+    cases: &Cases,
+    case: &str,
+    opts: &MatchOptions,
+    kind: SinkhornKind,
+) -> MatchOutput {
+    let (k0, d0, s0, z0) = cases.input(case, 0);
+    let (k1, d1, s1, z1) = cases.input(case, 1);
+    let a = ImageInput {
+        keypoints: &k0,
+        descriptors: &d0,
+        scores: Some(&s0),
+        width: z0.0,
+        height: z0.1,
+    };
+    let b = ImageInput {
+        keypoints: &k1,
+        descriptors: &d1,
+        scores: Some(&s1),
+        width: z1.0,
+        height: z1.1,
+    };
+    model.validate_image("image0", &a).unwrap();
+    model.validate_image("image1", &b).unwrap();
+    let mut ws = Workspace::default();
+    model.forward_unchecked(&mut ws, &a, &b, opts, kind)
+}
+
+fn check_model(name: &str) {
+    let model = load_model(name);
+    let cases = Cases::load(name);
+    assert!(cases.names.len() >= 10, "{name}: too few cases");
+    for case in &cases.names {
+        let mut opts = cases.options(case);
+        opts.keep_intermediates = true;
+        opts.return_indices = true;
+        opts.sinkhorn_tol = 0.0;
+        for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
+            let out = run_case(&model, &cases, case, &opts, kind);
+            let tag = format!("{name}/{case}/{kind:?}");
+            let want_m0: Vec<i32> = cases
+                .i64s(&format!("{case}.out.matches0"))
+                .iter()
+                .map(|&v| v as i32)
+                .collect();
+            let want_m1: Vec<i32> = cases
+                .i64s(&format!("{case}.out.matches1"))
+                .iter()
+                .map(|&v| v as i32)
+                .collect();
+            assert_eq!(out.matches0, want_m0, "{tag}: matches0");
+            assert_eq!(out.matches1, want_m1, "{tag}: matches1");
+            let e = max_abs(&out.scores0, &cases.f32s(&format!("{case}.out.mscores0")));
+            assert!(e < 1e-4, "{tag}: scores0 off by {e}");
+            let e = max_abs(&out.scores1, &cases.f32s(&format!("{case}.out.mscores1")));
+            assert!(e < 1e-4, "{tag}: scores1 off by {e}");
+            let tol_g = if model.config().is_superglue() {
+                1e-4
+            } else {
+                1e-5
+            };
+            let e = max_abs(
+                &out.matchability0,
+                &cases.f32s(&format!("{case}.out.gamma0")),
+            );
+            assert!(e < tol_g, "{tag}: matchability0 off by {e}");
+            let e = max_abs(
+                &out.matchability1,
+                &cases.f32s(&format!("{case}.out.gamma1")),
+            );
+            assert!(e < tol_g, "{tag}: matchability1 off by {e}");
+            let Some(inter) = &out.intermediates else {
+                continue; // empty image: nothing computed
+            };
+            for s in 0..2 {
+                let key = format!("{case}.enc{s}");
+                let e = rel_err(&inter.enc[s], &cases.f32s(&key));
+                assert!(e < 1e-4, "{tag}: {key} off by {e}");
+            }
+            for (l, feats) in inter.layers.iter().enumerate() {
+                for s in 0..2 {
+                    let key = format!("{case}.layer{l}.f{s}");
+                    if !cases.has(&key) {
+                        continue;
+                    }
+                    let e = rel_err(&feats[s], &cases.f32s(&key));
+                    assert!(e < 1e-4, "{tag}: {key} off by {e}");
+                }
+            }
+            for (l, (g, idx)) in inter.gammas.iter().zip(&out.sampled).enumerate() {
+                for s in 0..2 {
+                    let key = format!("{case}.bcas{l}.gamma{s}");
+                    let e = max_abs(&g[s], &cases.f32s(&key));
+                    assert!(e < 1e-5, "{tag}: {key} off by {e}");
+                    let key = format!("{case}.bcas{l}.idx{s}");
+                    let want: Vec<u32> = cases.i64s(&key).iter().map(|&v| v as u32).collect();
+                    assert_eq!(idx[s], want, "{tag}: {key}");
+                }
+            }
+            if out.matches0.len() > 1000 {
+                break; // the 10k case: the log-domain fallback is too slow to run twice here
+            }
+        }
+    }
+}
+
+#[test]
+fn makegnn_matches_reference() {
+    check_model("tiny_makegnn");
+}
+
+#[test]
+fn superglue_config_matches_reference() {
+    check_model("tiny_superglue");
+}
+
+/// Early stopping (the production default) gives the reference's matches.
+#[test]
+fn early_stopping_keeps_matches() {
+    for name in ["tiny_makegnn", "tiny_superglue"] {
+        let model = load_model(name);
+        let cases = Cases::load(name);
+        for case in &cases.names {
+            let mut opts = cases.options(case);
+            opts.sinkhorn_tol = MatchOptions::default().sinkhorn_tol;
+            let out = run_case(&model, &cases, case, &opts, SinkhornKind::Scaling);
+            let want: Vec<i32> = cases
+                .i64s(&format!("{case}.out.matches0"))
+                .iter()
+                .map(|&v| v as i32)
+                .collect();
+            assert_eq!(out.matches0, want, "{name}/{case}");
+        }
+    }
+}
+
+/// Same request, any thread count: bit-identical output.
+#[test]
+fn bit_identical_across_thread_counts() {
+    let model = load_model("tiny_makegnn");
+    let cases = Cases::load("tiny_makegnn");
+    for case in ["ratio", "unequal", "large"] {
+        let opts = MatchOptions {
+            return_indices: true,
+            ..cases.options(case)
+        };
+        let mut outs = Vec::new();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            outs.push(
+                pool.install(|| run_case(&model, &cases, case, &opts, SinkhornKind::Scaling)),
+            );
+        }
+        for o in &outs[1..] {
+            assert_eq!(o.matches0, outs[0].matches0, "{case}");
+            assert_eq!(o.matches1, outs[0].matches1, "{case}");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&o.scores0), bits(&outs[0].scores0), "{case}");
+            assert_eq!(
+                bits(&o.matchability0),
+                bits(&outs[0].matchability0),
+                "{case}"
+            );
+            assert_eq!(
+                bits(&o.matchability1),
+                bits(&outs[0].matchability1),
+                "{case}"
+            );
+            assert_eq!(o.sampled, outs[0].sampled, "{case}");
+        }
+    }
+}

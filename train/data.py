@@ -1,0 +1,391 @@
+"""Training pairs from real photos by random homographies (MODEL.md "Training").
+
+Every pair is a pure function of (photo list, pair index, seed, n, size): pair i is generated
+from ``np.random.default_rng([seed, i])``, so a pair cache can be deleted and regenerated
+bit-for-bit, and a resumed training run sees exactly the same data.
+
+    # pre-generate a cache (shards of SHARD pairs) ahead of training (optional, train.py also
+    # generates shards on the fly, interleaved with the steps):
+    python train/data.py gen --out /work/.cache/pairs/n512_s0 --n 512 --shards 0:40
+
+Per-sample keys are the model's (kpts0/1 (n,2) pixels, size0/1 (2,) = (W,H), desc0/1 (n,128)
+RootSIFT, scores0/1 (n,) SIFT responses / max) plus gt_matches0 (n,) = index into image 1, -1
+unmatched, -2 ignored, gt_matches1 likewise, and H (3,3) mapping image-0 pixels to image-1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import time
+
+import cv2
+import numpy as np
+
+cv2.setNumThreads(1)
+
+DATA_ROOT = os.environ.get("MAKEGNN_DATA", os.path.join(os.path.dirname(__file__), "..", "..",
+                                                         "shared", "data"))
+TRAIN_DIRS = ["opencv_samples", "lightglue_assets", "phototourism_sample"]
+# Not photos (or not to be used): a disparity map.
+TRAIN_EXCLUDE = {"opencv_samples/aloeGT.png", "opencv_samples/essential_mat_data.txt"}
+# Held out for homography evaluation (eval.py); never trained on.
+HOLDOUT = [
+    "lightglue_assets/sacre_coeur2.jpg",
+    "opencv_samples/leuvenB.jpg",
+    "phototourism_sample/st_pauls_cathedral_30776973_2635313996.jpg",
+    "phototourism_sample/united_states_capitol_26757027_6717084061.jpg",
+]
+# Real photographs shipped in scikit-image's wheel (skimage/data). Excluded on purpose:
+# motorcycle_left/right (that is dev/motorcycle_stereo), synthetic or non-photo images
+# (chessboard, color, logo, horse, phantom, clock_motion, blobs), microscopy/astro/medical
+# images (cell, ihc, hubble_deep_field, retina, microaneurysms).
+SKIMAGE_PHOTOS = ["astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png",
+                  "coins.png", "grass.png", "gravel.png", "moon.png", "page.png", "rocket.jpg",
+                  "text.png"]
+
+WIDTH, HEIGHT = 640, 480
+SHARD = 16
+MATCH_PX = 3.0
+UNMATCHED_PX = 5.0
+
+
+def skimage_dir() -> str:
+    import skimage
+
+    return os.path.join(os.path.dirname(skimage.__file__), "data")
+
+
+def train_photos(root: str = DATA_ROOT) -> list[str]:
+    files = []
+    for d in TRAIN_DIRS:
+        for f in sorted(glob.glob(os.path.join(root, "train", d, "*"))):
+            rel = f"{d}/{os.path.basename(f)}"
+            if rel in TRAIN_EXCLUDE or rel in HOLDOUT:
+                continue
+            if os.path.splitext(f)[1].lower() in (".jpg", ".jpeg", ".png"):
+                files.append(f)
+    files += [os.path.join(skimage_dir(), f) for f in SKIMAGE_PHOTOS]
+    assert not any("/dev/" in f for f in files)
+    return files
+
+
+def holdout_photos(root: str = DATA_ROOT) -> list[str]:
+    return [os.path.join(root, "train", f) for f in HOLDOUT]
+
+
+_IMG_CACHE: dict[str, np.ndarray] = {}
+
+
+def load_photo(path: str) -> np.ndarray:
+    """BGR uint8 (grey photos are replicated to 3 channels), cached in memory."""
+    im = _IMG_CACHE.get(path)
+    if im is None:
+        im = cv2.imread(path, cv2.IMREAD_COLOR)
+        if im is None:
+            raise FileNotFoundError(path)
+        _IMG_CACHE[path] = im
+    return im
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def warp_points(H: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply H to (n,2) points; returns (points, valid) with valid = positive depth."""
+    ph = np.concatenate([p, np.ones((len(p), 1))], 1) @ H.T
+    w = ph[:, 2]
+    valid = w > 1e-8
+    out = ph[:, :2] / np.where(valid, w, 1.0)[:, None]
+    return out, valid
+
+
+def sample_homography(rng: np.random.Generator, w: int, h: int, max_angle: float = 45.0,
+                      scale: tuple[float, float] = (0.6, 1.6), persp: float = 0.15,
+                      min_overlap: float = 0.35, tries: int = 50) -> np.ndarray:
+    """H mapping image-0 pixels to image-1 pixels (both w x h): rotation, log-uniform scale,
+    perspective corner jitter and translation, keeping >= min_overlap of each image visible in
+    the other (checked on a grid)."""
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    c = np.array([w / 2, h / 2])
+    gx, gy = np.meshgrid(np.linspace(0, w, 16), np.linspace(0, h, 12))
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    best = None
+    for _ in range(tries):
+        a = np.deg2rad(rng.uniform(-max_angle, max_angle))
+        s = np.exp(rng.uniform(np.log(scale[0]), np.log(scale[1])))
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * s
+        # Corners of image 1's window, expressed in image 0.
+        # image 1 shows content s times larger, rotated by a: its window in image 0 is 1/s.
+        q = (corners - c) @ (R / (s * s)).T
+        q = q + rng.uniform(-persp, persp, (4, 2)) * np.array([w, h]) / s
+        t = rng.uniform(-0.3, 0.3, 2) * np.array([w, h])
+        q = q + c + t
+        H10 = cv2.getPerspectiveTransform(corners.astype(np.float32), q.astype(np.float32))
+        H10 = H10.astype(np.float64)
+        try:
+            H01 = np.linalg.inv(H10)
+        except np.linalg.LinAlgError:
+            continue
+        p10, v10 = warp_points(H10, grid)
+        p01, v01 = warp_points(H01, grid)
+        in0 = v10 & (p10[:, 0] >= 0) & (p10[:, 0] < w) & (p10[:, 1] >= 0) & (p10[:, 1] < h)
+        in1 = v01 & (p01[:, 0] >= 0) & (p01[:, 0] < w) & (p01[:, 1] >= 0) & (p01[:, 1] < h)
+        ov = min(in0.mean(), in1.mean())
+        if v10.all() and ov >= min_overlap:
+            return H01 / H01[2, 2]
+        if v10.all() and (best is None or ov > best[0]):
+            best = (ov, H01 / H01[2, 2])
+    if best is None:
+        return np.eye(3)
+    return best[1]
+
+
+def photo_to_view(rng: np.random.Generator, shape: tuple[int, int], w: int, h: int) -> np.ndarray:
+    """Similarity mapping photo pixels to a random w x h crop of the photo (scaled to cover)."""
+    ph, pw = shape
+    s = max(w / pw, h / ph) * rng.uniform(1.0, 1.6)
+    ox = rng.uniform(0, pw * s - w)
+    oy = rng.uniform(0, ph * s - h)
+    return np.array([[s, 0, -ox], [0, s, -oy], [0, 0, 1]], np.float64)
+
+
+# ----------------------------------------------------------------------------- photometric
+
+def photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """Strong photometric augmentation of a BGR uint8 image; returns grey uint8."""
+    x = img.astype(np.float32) / 255.0
+    # colour shift: per-channel gain and offset
+    x = x * rng.uniform(0.8, 1.2, 3)[None, None] + rng.uniform(-0.05, 0.05, 3)[None, None]
+    # brightness / contrast
+    x = (x - 0.5) * rng.uniform(0.5, 1.5) + 0.5 + rng.uniform(-0.2, 0.2)
+    x = np.clip(x, 0, 1)
+    # gamma
+    x = x ** np.exp(rng.uniform(np.log(0.5), np.log(2.0)))
+    g = cv2.cvtColor((x * 255).astype(np.float32), cv2.COLOR_BGR2GRAY)
+    r = rng.uniform()
+    if r < 0.25:  # gaussian blur
+        g = cv2.GaussianBlur(g, (0, 0), rng.uniform(0.5, 2.0))
+    elif r < 0.45:  # motion blur
+        k = int(rng.integers(3, 12))
+        ker = np.zeros((k, k), np.float32)
+        ker[k // 2] = 1.0
+        M = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), rng.uniform(0, 180), 1.0)
+        ker = cv2.warpAffine(ker, M, (k, k))
+        ker /= max(ker.sum(), 1e-6)
+        g = cv2.filter2D(g, -1, ker)
+    if rng.uniform() < 0.7:  # gaussian noise
+        g = g + rng.normal(0, rng.uniform(1, 12), g.shape).astype(np.float32)
+    if rng.uniform() < 0.2:  # salt and pepper / speckle
+        m = rng.uniform(size=g.shape) < rng.uniform(0.001, 0.01)
+        g[m] = rng.choice([0.0, 255.0], size=int(m.sum()))
+    g = np.clip(g, 0, 255).astype(np.uint8)
+    if rng.uniform() < 0.5:  # real JPEG artefacts
+        q = int(rng.integers(15, 90))
+        ok, buf = cv2.imencode(".jpg", g, [cv2.IMWRITE_JPEG_QUALITY, q])
+        g = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    return g
+
+
+# ----------------------------------------------------------------------------- features
+
+_SIFT = None
+
+
+def rootsift(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.maximum(d.sum(1, keepdims=True), 1e-12)
+    return np.sqrt(d)
+
+
+def extract(gray: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV SIFT -> RootSIFT, top n by response. Returns kpts (m,2), desc (m,128), resp (m,)."""
+    global _SIFT
+    if _SIFT is None:
+        _SIFT = cv2.SIFT_create(contrastThreshold=0.02)
+    kps, desc = _SIFT.detectAndCompute(gray, None)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32)
+    resp = np.array([k.response for k in kps], np.float32)
+    order = np.argsort(-resp, kind="stable")[:n]
+    pts = np.array([k.pt for k in kps], np.float32)[order]
+    return pts, rootsift(desc[order]), resp[order]
+
+
+def random_rootsift(rng: np.random.Generator, m: int) -> np.ndarray:
+    d = np.abs(rng.normal(size=(m, 128))) ** 2 * (rng.uniform(size=(m, 128)) < 0.6)
+    d[:, 0] += 1e-3
+    return rootsift(d)
+
+
+def ground_truth(k0: np.ndarray, k1: np.ndarray, H: np.ndarray, size1: tuple[int, int],
+                 size0: tuple[int, int], real0: np.ndarray, real1: np.ndarray,
+                 match_px: float = MATCH_PX, unmatched_px: float = UNMATCHED_PX):
+    """GT by reprojection: mutual NN with symmetric error < match_px -> match; nearest > unmatched_px
+    or projected outside the other image -> -1; else -2 (ignored). Padding rows are -1 and are
+    never candidates."""
+    n0, n1 = len(k0), len(k1)
+    gt0 = np.full(n0, -1, np.int64)
+    gt1 = np.full(n1, -1, np.int64)
+    i0 = np.nonzero(real0)[0]
+    i1 = np.nonzero(real1)[0]
+    if len(i0) == 0 or len(i1) == 0:
+        return gt0, gt1
+    a, b = k0[i0].astype(np.float64), k1[i1].astype(np.float64)
+    a1, va = warp_points(H, a)
+    b0, vb = warp_points(np.linalg.inv(H), b)
+    d01 = np.linalg.norm(a1[:, None] - b[None], axis=2)
+    d10 = np.linalg.norm(a[:, None] - b0[None], axis=2)
+    e = np.maximum(d01, d10)
+    e[~va] = np.inf
+    e[:, ~vb] = np.inf
+    nn0 = e.argmin(1)
+    nn1 = e.argmin(0)
+    min0 = e[np.arange(len(i0)), nn0]
+    min1 = e[nn1, np.arange(len(i1))]
+    w1, h1 = size1
+    w0, h0 = size0
+    out0 = ~va | (a1[:, 0] < 0) | (a1[:, 0] >= w1) | (a1[:, 1] < 0) | (a1[:, 1] >= h1)
+    out1 = ~vb | (b0[:, 0] < 0) | (b0[:, 0] >= w0) | (b0[:, 1] < 0) | (b0[:, 1] >= h0)
+    g0 = np.where((min0 > unmatched_px) | out0, -1, -2)
+    g1 = np.where((min1 > unmatched_px) | out1, -1, -2)
+    mutual = nn1[nn0] == np.arange(len(i0))
+    ok = mutual & (min0 < match_px)
+    g0[ok] = i1[nn0[ok]]
+    g1[nn0[ok]] = i0[ok]
+    gt0[i0] = g0
+    gt1[i1] = g1
+    return gt0, gt1
+
+
+def features_padded(rng, gray, n, pad: bool):
+    h, w = gray.shape
+    k, d, r = extract(gray, n)
+    s = r / max(float(r.max()), 1e-12) if len(r) else r
+    real = np.ones(len(k), bool)
+    if pad and len(k) < n:
+        m = n - len(k)
+        k = np.concatenate([k, (rng.uniform(size=(m, 2)) * [w - 1, h - 1]).astype(np.float32)])
+        d = np.concatenate([d, random_rootsift(rng, m)])
+        s = np.concatenate([s, rng.uniform(0, 0.2, m).astype(np.float32)])
+        real = np.concatenate([real, np.zeros(m, bool)])
+    return k.astype(np.float32), d.astype(np.float32), s.astype(np.float32), real
+
+
+def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, h: int = HEIGHT,
+              pad: bool = True) -> dict:
+    rng = np.random.default_rng([seed, index])
+    photo = photos[int(rng.integers(len(photos)))]
+    img = load_photo(photo)
+    A = photo_to_view(rng, img.shape[:2], w, h)
+    H = sample_homography(rng, w, h)
+    im0 = cv2.warpPerspective(img, A, (w, h), flags=cv2.INTER_LINEAR)
+    im1 = cv2.warpPerspective(img, H @ A, (w, h), flags=cv2.INTER_LINEAR)
+    if rng.uniform() < 0.5:  # swap the roles so both directions of the warp are seen
+        im0, im1, H = im1, im0, np.linalg.inv(H)
+        H = H / H[2, 2]
+    g0 = photometric(rng, im0)
+    g1 = photometric(rng, im1)
+    k0, d0, s0, r0 = features_padded(rng, g0, n, pad)
+    k1, d1, s1, r1 = features_padded(rng, g1, n, pad)
+    gt0, gt1 = ground_truth(k0, k1, H, (w, h), (w, h), r0, r1)
+    size = np.array([w, h], np.float32)
+    return {"kpts0": k0, "kpts1": k1, "size0": size, "size1": size.copy(), "desc0": d0,
+            "desc1": d1, "scores0": s0, "scores1": s1, "gt_matches0": gt0, "gt_matches1": gt1,
+            "H": H.astype(np.float64), "photo": os.path.basename(photo), "img0": g0, "img1": g1}
+
+
+# ----------------------------------------------------------------------------- shard cache
+
+ARRAY_KEYS = ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "gt_matches0",
+              "gt_matches1", "H"]
+
+
+def shard_path(cache: str, s: int) -> str:
+    return os.path.join(cache, f"shard_{s:05d}.npz")
+
+
+def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str:
+    os.makedirs(cache, exist_ok=True)
+    pairs = [make_pair(photos, s * SHARD + j, seed, n) for j in range(SHARD)]
+    arr = {}
+    for k in ARRAY_KEYS:
+        v = np.stack([p[k] for p in pairs])
+        if k.startswith("desc"):
+            v = v.astype(np.float16)  # RootSIFT values in [0,1]; halves the cache
+        elif k.startswith("gt"):
+            v = v.astype(np.int16)
+        arr[k] = v
+    arr["size"] = np.array([WIDTH, HEIGHT], np.float32)
+    arr["meta"] = np.array([seed, n, SHARD], np.int64)
+    path = shard_path(cache, s)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arr)
+    os.replace(tmp, path)
+    return path
+
+
+def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None = None) -> dict:
+    """Load shard s, generating it first when missing or made with other parameters."""
+    path = shard_path(cache, s)
+    if os.path.exists(path):
+        z = np.load(path)
+        if list(z["meta"]) == [seed, n, SHARD]:
+            return {k: z[k] for k in z.files}
+    write_shard(cache, s, photos if photos is not None else train_photos(), seed, n)
+    z = np.load(path)
+    return {k: z[k] for k in z.files}
+
+
+def stats(p: dict) -> dict:
+    g = p["gt_matches0"]
+    return {"matches": int((g >= 0).sum()), "unmatched": int((g == -1).sum()),
+            "ignored": int((g == -2).sum())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("gen", help="generate shards start:end into --out")
+    g.add_argument("--out", required=True)
+    g.add_argument("--n", type=int, default=512)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--shards", default="0:8")
+    v = sub.add_parser("show", help="draw a few pairs with GT matches to a PNG")
+    v.add_argument("--out", default="/tmp/pairs.png")
+    v.add_argument("--n", type=int, default=512)
+    v.add_argument("--count", type=int, default=4)
+    args = ap.parse_args()
+    photos = train_photos()
+    if args.cmd == "gen":
+        a, b = (int(x) for x in args.shards.split(":"))
+        t = time.time()
+        for s in range(a, b):
+            write_shard(args.out, s, photos, args.seed, args.n)
+            dt = time.time() - t
+            print(f"shard {s}: {(s - a + 1) * SHARD / dt:.2f} pairs/s", flush=True)
+    else:
+        rows = []
+        for i in range(args.count):
+            t = time.time()
+            p = make_pair(photos, i, 1234, args.n)
+            print(p["photo"], stats(p), f"{time.time() - t:.3f}s")
+            rows.append(draw_pair(p))
+        cv2.imwrite(args.out, np.concatenate(rows, 0))
+
+
+def draw_pair(p: dict, w: int = WIDTH, h: int = HEIGHT) -> np.ndarray:
+    canvas = cv2.cvtColor(np.concatenate([p["img0"], p["img1"]], 1), cv2.COLOR_GRAY2BGR)
+    for i, (k, g) in enumerate([(p["kpts0"], p["gt_matches0"]), (p["kpts1"], p["gt_matches1"])]):
+        for (x, y), m in zip(k, g):
+            col = (0, 255, 0) if m >= 0 else ((0, 0, 255) if m == -1 else (255, 0, 0))
+            cv2.circle(canvas, (int(x) + i * w, int(y)), 2, col, -1)
+    for i, j in enumerate(p["gt_matches0"]):
+        if j >= 0 and i % 8 == 0:
+            a, b = p["kpts0"][i], p["kpts1"][j]
+            cv2.line(canvas, (int(a[0]), int(a[1])), (int(b[0]) + w, int(b[1])), (0, 255, 255), 1)
+    return canvas
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,349 @@
+"""Evaluate MaKeGNN weights against NN + ratio test and mutual NN on the same RootSIFT features.
+
+    python train/eval.py --weights /work/.cache/runs/makegnn/latest.safetensors \
+        --md /work/.cache/runs/makegnn/eval.md --plot /work/.cache/runs/makegnn/eval.png
+
+Sets (reported separately): (a) ``holdout``: random-homography warps of the held-out photos
+(data.HOLDOUT, fixed seed, --holdout-pairs pairs, 1024 keypoints, no padding); (b) ``graf``:
+Oxford graffiti 1 -> 3 (H1to3p.xml); (c) ``tum``: the 58 TUM fr3 office pairs with poses.
+Metrics as in SuperGlue's evaluation: precision (homography: reprojection error < 3 px; pose:
+symmetric epipolar distance < 5e-4 in normalised coordinates), recall of the GT matches
+(homography sets), matching score = correct matches / keypoints of image 0, homography AUC of the
+mean corner error at 1/3/5/10 px (cv2.findHomography RANSAC 3 px), pose AUC of max(angle error R,
+angle error t) at 5/10/20 degrees (essential matrix RANSAC, 1 px / mean focal, conf 0.99999).
+``--weights`` takes safetensors files or training checkpoints, optionally as LABEL=PATH, repeated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import cv2
+import numpy as np
+import torch
+
+torch.set_num_threads(1)
+cv2.setNumThreads(1)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import data as D  # noqa: E402
+from export import load_model  # noqa: E402
+from model import Config, MaKeGNN  # noqa: E402
+
+DEV = os.path.join(D.DATA_ROOT, "dev")
+
+
+# ----------------------------------------------------------------------------- models / matchers
+
+def load_any(path: str) -> MaKeGNN:
+    if path.endswith(".safetensors"):
+        return load_model(path)
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    model = MaKeGNN(Config(**ck["config"]))
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def model_matcher(model: MaKeGNN, ratio: float, threshold: float):
+    def match(f0, f1):
+        if len(f0["kpts"]) == 0 or len(f1["kpts"]) == 0:
+            return np.full(len(f0["kpts"]), -1)
+        d = {"kpts0": torch.from_numpy(f0["kpts"])[None], "kpts1": torch.from_numpy(f1["kpts"])[None],
+             "desc0": torch.from_numpy(f0["desc"])[None], "desc1": torch.from_numpy(f1["desc"])[None],
+             "scores0": torch.from_numpy(f0["scores"])[None],
+             "scores1": torch.from_numpy(f1["scores"])[None],
+             "size0": torch.tensor([f0["size"]], dtype=torch.float32),
+             "size1": torch.tensor([f1["size"]], dtype=torch.float32)}
+        with torch.no_grad():
+            out = model(d, ratio=ratio, threshold=threshold)
+        return out["matches0"][0].numpy()
+    return match
+
+
+def nn_matcher(ratio: float | None, mutual: bool):
+    def match(f0, f1):
+        if len(f0["kpts"]) == 0 or len(f1["kpts"]) < 2:
+            return np.full(len(f0["kpts"]), -1)
+        sim = f0["desc"] @ f1["desc"].T  # unit vectors: dist^2 = 2 - 2 sim
+        dist = np.sqrt(np.maximum(2 - 2 * sim, 0))
+        part = np.argpartition(dist, 1, axis=1)[:, :2]
+        d2 = np.take_along_axis(dist, part, 1)
+        o = np.argsort(d2, 1)
+        nn = np.take_along_axis(part, o[:, :1], 1)[:, 0]
+        d_sorted = np.take_along_axis(d2, o, 1)
+        ok = np.ones(len(nn), bool)
+        if ratio is not None:
+            ok &= d_sorted[:, 0] < ratio * d_sorted[:, 1]
+        if mutual:
+            nn1 = dist.argmin(0)
+            ok &= nn1[nn] == np.arange(len(nn))
+        return np.where(ok, nn, -1)
+    return match
+
+
+# ----------------------------------------------------------------------------- data
+
+def feats(gray: np.ndarray, n: int) -> dict:
+    k, d, r = D.extract(gray, n)
+    s = r / max(float(r.max()), 1e-12) if len(r) else r
+    return {"kpts": k, "desc": d, "scores": s.astype(np.float32),
+            "size": (gray.shape[1], gray.shape[0])}
+
+
+def holdout_set(count: int, n: int, seed: int = 100) -> list[dict]:
+    cache = f"/work/.cache/pairs/eval_holdout_n{n}_s{seed}_c{count}.pt"
+    if os.path.exists(cache):
+        return torch.load(cache, weights_only=False)
+    photos = D.holdout_photos()
+    out = []
+    for i in range(count):
+        p = D.make_pair(photos, i, seed, n, pad=False)
+        out.append({"f0": {"kpts": p["kpts0"], "desc": p["desc0"], "scores": p["scores0"],
+                           "size": (D.WIDTH, D.HEIGHT)},
+                    "f1": {"kpts": p["kpts1"], "desc": p["desc1"], "scores": p["scores1"],
+                           "size": (D.WIDTH, D.HEIGHT)},
+                    "H": p["H"], "name": f"{p['photo']}#{i}"})
+    os.makedirs(os.path.dirname(cache), exist_ok=True)
+    torch.save(out, cache)
+    return out
+
+
+def graf_set(n: int) -> list[dict]:
+    fs = cv2.FileStorage(os.path.join(DEV, "graf", "H1to3p.xml"), cv2.FILE_STORAGE_READ)
+    H = fs.getNode("H13").mat().astype(np.float64)
+    g0 = cv2.imread(os.path.join(DEV, "graf", "graf1.png"), cv2.IMREAD_GRAYSCALE)
+    g1 = cv2.imread(os.path.join(DEV, "graf", "graf3.png"), cv2.IMREAD_GRAYSCALE)
+    return [{"f0": feats(g0, n), "f1": feats(g1, n), "H": H, "name": "graf1-3"}]
+
+
+def tum_set(n: int) -> list[dict]:
+    root = os.path.join(DEV, "tum_fr3_office")
+    out, cache = [], {}
+    for line in open(os.path.join(root, "pairs_with_pseudo_gt_colmap_sift.txt")):
+        t = line.split()
+        if len(t) < 38:
+            continue
+        vals = np.array(t[4:], np.float64)
+        K0, K1, T = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:34].reshape(4, 4)
+        for name in t[:2]:
+            if name not in cache:
+                cache[name] = feats(cv2.imread(os.path.join(root, name), cv2.IMREAD_GRAYSCALE), n)
+        out.append({"f0": cache[t[0]], "f1": cache[t[1]], "K0": K0, "K1": K1, "T": T,
+                    "name": f"{t[0]} {t[1]}"})
+    return out
+
+
+# ----------------------------------------------------------------------------- metrics
+
+def auc(errors, thresholds):
+    errors = np.sort(np.asarray(errors, np.float64))
+    recall = (np.arange(len(errors)) + 1) / len(errors)
+    errors = np.r_[0.0, errors]
+    recall = np.r_[0.0, recall]
+    res = []
+    for t in thresholds:
+        last = np.searchsorted(errors, t)
+        r = np.r_[recall[:last], recall[last - 1]]
+        e = np.r_[errors[:last], t]
+        res.append(np.trapezoid(r, x=e) / t)
+    return res
+
+
+def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
+    k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
+    i = np.nonzero(m0 >= 0)[0]
+    j = m0[i]
+    p0, p1 = k0[i].astype(np.float64), k1[j].astype(np.float64)
+    if len(i):
+        a, _ = D.warp_points(H, p0)
+        b, _ = D.warp_points(np.linalg.inv(H), p1)
+        err = np.maximum(np.linalg.norm(a - p1, axis=1), np.linalg.norm(b - p0, axis=1))
+        correct = err < D.MATCH_PX
+    else:
+        correct = np.zeros(0, bool)
+    gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
+                            np.ones(len(k0), bool), np.ones(len(k1), bool))
+    n_gt = int((gt0 >= 0).sum())
+    recall = float(((m0 == gt0) & (gt0 >= 0)).sum()) / max(1, n_gt)
+    w, h = pair["f0"]["size"]
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    cerr = np.inf
+    if len(i) >= 4:
+        Hest, _ = cv2.findHomography(p0, p1, cv2.RANSAC, 3.0, maxIters=10000, confidence=0.9999)
+        if Hest is not None:
+            a, _ = D.warp_points(Hest, corners)
+            b, _ = D.warp_points(H, corners)
+            cerr = float(np.linalg.norm(a - b, axis=1).mean())
+    return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
+            "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)), "err": cerr}
+
+
+def to_norm(p, K):
+    return (p - K[[0, 1], [2, 2]][None]) / K[[0, 1], [0, 1]][None]
+
+
+def epipolar_error(n0, n1, T):
+    t, R = T[:3, 3], T[:3, :3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    x0 = np.c_[n0, np.ones(len(n0))]
+    x1 = np.c_[n1, np.ones(len(n1))]
+    Ep0 = x0 @ E.T
+    p1Ep0 = np.sum(x1 * Ep0, -1)
+    Etp1 = x1 @ E
+    d = p1Ep0 ** 2 * (1.0 / (Ep0[:, 0] ** 2 + Ep0[:, 1] ** 2) + 1.0 / (Etp1[:, 0] ** 2 + Etp1[:, 1] ** 2))
+    return d
+
+
+def angle_error_mat(R1, R2):
+    c = np.clip((np.trace(R1.T @ R2) - 1) / 2, -1.0, 1.0)
+    return np.rad2deg(np.abs(np.arccos(c)))
+
+
+def angle_error_vec(v1, v2):
+    n = np.linalg.norm(v1) * np.linalg.norm(v2)
+    return np.rad2deg(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0)))
+
+
+def estimate_pose(n0, n1, K0, K1, thresh=1.0, conf=0.99999):
+    if len(n0) < 5:
+        return None
+    f = np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
+    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh / f, prob=conf,
+                                   method=cv2.RANSAC)
+    if E is None:
+        return None
+    best, ret = 0, None
+    for _E in np.split(E, len(E) / 3):
+        nin, R, t, _ = cv2.recoverPose(_E, n0, n1, np.eye(3), 1e9, mask=mask)
+        if nin > best:
+            best, ret = nin, (R, t[:, 0])
+    return ret
+
+
+def pose_metrics(pair: dict, m0: np.ndarray) -> dict:
+    k0, k1 = pair["f0"]["kpts"], pair["f1"]["kpts"]
+    i = np.nonzero(m0 >= 0)[0]
+    n0 = to_norm(k0[i].astype(np.float64), pair["K0"])
+    n1 = to_norm(k1[m0[i]].astype(np.float64), pair["K1"])
+    T = pair["T"]
+    correct = epipolar_error(n0, n1, T) < 5e-4 if len(i) else np.zeros(0, bool)
+    ret = estimate_pose(n0, n1, pair["K0"], pair["K1"])
+    err = np.inf
+    if ret is not None:
+        R, t = ret
+        et = angle_error_vec(t, T[:3, 3])
+        et = min(et, 180 - et)
+        err = max(angle_error_mat(R, T[:3, :3]), et)
+    return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
+            "recall": float("nan"), "ms": float(correct.sum()) / max(1, len(k0)), "err": err}
+
+
+# ----------------------------------------------------------------------------- main
+
+def run(sets, methods):
+    res = {}
+    for sname, (pairs, kind) in sets.items():
+        for mname, fn in methods.items():
+            t = time.time()
+            rows = [(homography_metrics if kind == "H" else pose_metrics)(p, fn(p["f0"], p["f1"]))
+                    for p in pairs]
+            dt = (time.time() - t) / len(pairs)
+            res[(sname, mname)] = {"rows": rows, "s_per_pair": dt, "kind": kind}
+            print(f"{sname:8s} {mname:24s} {dt:.3f} s/pair", flush=True)
+    return res
+
+
+def summarise(res):
+    lines = ["| set | method | pairs | matches | precision | recall | matching score | AUC | s/pair |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for (s, m), r in res.items():
+        rows = r["rows"]
+        errs = [x["err"] for x in rows]
+        if r["kind"] == "H":
+            th = [1, 3, 5, 10]
+            a = auc(errs, th)
+            astr = " / ".join(f"{100 * x:.1f}" for x in a) + " (@1/3/5/10 px)"
+        else:
+            th = [5, 10, 20]
+            a = auc(errs, th)
+            astr = " / ".join(f"{100 * x:.1f}" for x in a) + " (@5/10/20 deg)"
+        rec = np.mean([x["recall"] for x in rows])
+        lines.append(f"| {s} | {m} | {len(rows)} | {np.mean([x['matches'] for x in rows]):.0f} | "
+                     f"{100 * np.mean([x['precision'] for x in rows]):.1f} | "
+                     f"{'-' if np.isnan(rec) else f'{100 * rec:.1f}'} | "
+                     f"{100 * np.mean([x['ms'] for x in rows]):.1f} | {astr} | {r['s_per_pair']:.3f} |")
+    return "\n".join(lines)
+
+
+def plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = list(dict.fromkeys(s for s, _ in res))
+    fig, axes = plt.subplots(1, len(sets), figsize=(5 * len(sets), 4))
+    axes = np.atleast_1d(axes)
+    for ax, s in zip(axes, sets):
+        for (s2, m), r in res.items():
+            if s2 != s:
+                continue
+            e = np.sort(np.array([x["err"] for x in r["rows"]]))
+            ax.step(e, (np.arange(len(e)) + 1) / len(e), where="post", label=m)
+        hom = res[(s, next(m for s2, m in res if s2 == s))]["kind"] == "H"
+        ax.set_xlim(0, 10 if hom else 20)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("mean corner error (px)" if hom else "pose error (deg)")
+        ax.set_ylabel("fraction of pairs")
+        ax.set_title(s)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", action="append", default=[], help="[LABEL=]PATH, repeatable")
+    ap.add_argument("--md", default="eval.md")
+    ap.add_argument("--plot", default="eval.png")
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--holdout-pairs", type=int, default=100)
+    ap.add_argument("--sets", default="holdout,graf,tum")
+    ap.add_argument("--ratio", type=float, default=128 / 1000,
+                    help="BCAS sampling ratio (training ratio by default; the service default "
+                    "is 128/2000 for 2000 keypoints)")
+    ap.add_argument("--threshold", type=float, default=0.2)
+    args = ap.parse_args()
+    t = time.time()
+    want = args.sets.split(",")
+    sets = {}
+    if "holdout" in want:
+        sets["holdout"] = (holdout_set(args.holdout_pairs, args.n), "H")
+    if "graf" in want:
+        sets["graf"] = (graf_set(args.n), "H")
+    if "tum" in want:
+        sets["tum"] = (tum_set(args.n), "P")
+    print(f"features: {time.time() - t:.1f}s", flush=True)
+    methods = {"NN + ratio 0.8": nn_matcher(0.8, False), "mutual NN": nn_matcher(None, True)}
+    for w in args.weights:
+        label, path = w.split("=", 1) if "=" in w else (os.path.basename(w), w)
+        methods[label] = model_matcher(load_any(path), args.ratio, args.threshold)
+    res = run(sets, methods)
+    table = summarise(res)
+    header = (f"# Matching evaluation\n\n{args.n} RootSIFT keypoints per image; BCAS ratio "
+              f"{args.ratio:.4f}; match threshold {args.threshold}. weights: "
+              f"{', '.join(args.weights) or 'none'}\n\n")
+    with open(args.md, "w") as f:
+        f.write(header + table + "\n")
+    plot(res, args.plot)
+    print(table)
+    print(f"wrote {args.md} and {args.plot} in {time.time() - t:.0f}s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,215 @@
+"""Regenerate the Rust parity fixtures under tests/fixtures/ from this reference.
+
+    python train/make_fixtures.py [--out tests/fixtures] [--check]
+
+Writes, for a small random MaKeGNN model and a small random SuperGlue-config model:
+  <name>.safetensors        the weights, in the engine's format (docs/weights.md)
+  <name>_cases.safetensors  inputs, options and every intermediate the Rust tests compare.
+With --check it regenerates into a temporary folder and fails if any committed tensor differs
+(the CI guard that the Rust engine is tested against what the reference computes today).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from export import save_model
+from model import Config, MaKeGNN
+
+torch.use_deterministic_algorithms(True)
+
+
+def randomize(model: MaKeGNN, gen: torch.Generator) -> None:
+    """Give every BatchNorm non-trivial statistics so that folding is exercised."""
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            c = mod.num_features
+            mod.running_mean.copy_(0.1 * torch.randn(c, generator=gen))
+            mod.running_var.copy_(0.5 + torch.rand(c, generator=gen))
+            mod.weight.data.copy_(1 + 0.1 * torch.randn(c, generator=gen))
+            mod.bias.data.copy_(0.1 * torch.randn(c, generator=gen))
+        if isinstance(mod, torch.nn.Linear):
+            mod.bias.data.copy_(0.05 * torch.randn(mod.bias.shape, generator=gen))
+    # Keep residual paths dominant and the final projection near a scaled identity, so that a
+    # random model still finds matches between the related descriptor sets of make_pair.
+    for mod in model.modules():
+        if hasattr(mod, "lins") and isinstance(mod.lins, torch.nn.ModuleList):
+            mod.lins[-1].weight.data.mul_(0.3)
+    dim = model.cfg.descriptor_dim
+    model.final_proj.weight.data.copy_(6 * torch.eye(dim) + 0.05 * torch.randn(dim, dim, generator=gen))
+    model.bin_score.data.fill_(0.5)
+
+
+def make_pair(gen, m, n, dim, w=640, h=480, overlap=0.7, dup=0, same_point=False):
+    """Image B sees a shifted, noisy copy of part of image A, so matches exist."""
+    kp0 = torch.rand(m, 2, generator=gen) * torch.tensor([w - 1.0, h - 1.0])
+    d0 = torch.randn(m, dim, generator=gen)
+    common = min(int(overlap * min(m, n)), m, n)
+    kp1 = torch.rand(n, 2, generator=gen) * torch.tensor([w - 1.0, h - 1.0])
+    d1 = torch.randn(n, dim, generator=gen)
+    if common > 0:
+        shift = torch.tensor([7.0, -5.0])
+        kp1[:common] = (kp0[:common] + shift + 0.5 * torch.randn(common, 2, generator=gen)).clamp(
+            torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
+        d1[:common] = d0[:common] + 0.3 * torch.randn(common, dim, generator=gen)
+        perm = torch.randperm(n, generator=gen)
+        kp1, d1 = kp1[perm], d1[perm]
+    if dup > 0:  # the same location detected twice (different orientation -> descriptor)
+        kp0[m - dup:] = kp0[:dup]
+        kp1[n - dup:] = kp1[:dup]
+    if same_point:
+        kp0[:] = torch.tensor([100.5, 200.25])
+        kp1[:] = torch.tensor([300.0, 50.0])
+    s0 = torch.rand(m, generator=gen)
+    s1 = torch.rand(n, generator=gen)
+    return dict(kpts0=kp0, kpts1=kp1, desc0=d0, desc1=d1, scores0=s0, scores1=s1,
+                size0=torch.tensor([float(w), float(h)]), size1=torch.tensor([float(w), float(h)]))
+
+
+# name, M, N, options, extra pair args
+CASES = [
+    ("basic", 60, 45, {}, {}),
+    ("unequal", 120, 37, {"threshold": 0.05}, {}),
+    ("explicit_k", 80, 90, {"k": 12, "sinkhorn_iters": 30}, {}),
+    ("k_above_n", 5, 7, {"k": 8}, {}),
+    ("one_one", 1, 1, {"threshold": 0.0}, {}),
+    ("one_many", 1, 30, {}, {}),
+    ("empty0", 0, 10, {}, {}),
+    ("empty1", 10, 0, {}, {}),
+    ("empty_both", 0, 0, {}, {}),
+    ("duplicates", 64, 64, {"k": 16}, {"dup": 20}),
+    ("one_point", 40, 33, {"k": 5}, {"same_point": True}),
+    ("ratio", 300, 250, {"ratio": 0.2}, {"w": 1024, "h": 300}),
+    ("large", 10000, 10000, {"threshold": 0.0}, {}),
+]
+LARGE = {"large"}
+
+
+def run_case(model: MaKeGNN, pair: dict, opts: dict) -> dict:
+    data = {k: v[None] for k, v in pair.items()}
+    kw = dict(ratio=opts.get("ratio", 128.0 / 2000.0), k=opts.get("k"),
+              sinkhorn_iters=opts.get("sinkhorn_iters", 100), threshold=opts.get("threshold", 0.2))
+    with torch.no_grad():
+        return model(data, keep=True, **kw)
+
+
+def case_tensors(name: str, pair: dict, opts: dict, out: dict, large: bool) -> dict[str, torch.Tensor]:
+    t = {f"{name}.in.{k}": v.clone() for k, v in pair.items()}
+    o = {
+        "threshold": opts.get("threshold", 0.2),
+        "sinkhorn_iters": opts.get("sinkhorn_iters", 100),
+        "ratio": opts.get("ratio", 128.0 / 2000.0),
+        "k": opts.get("k", -1),
+    }
+    t[f"{name}.opt"] = torch.tensor([o["threshold"], o["sinkhorn_iters"], o["ratio"], o["k"]],
+                                    dtype=torch.float64)
+    for key in ("matches0", "matches1"):
+        t[f"{name}.out.{key}"] = out[key][0].to(torch.int64).contiguous()
+    for key in ("mscores0", "mscores1", "gamma0", "gamma1"):
+        t[f"{name}.out.{key}"] = out[key][0].contiguous()
+    if "enc0" in out:
+        t[f"{name}.enc0"] = out["enc0"][0].contiguous()
+        t[f"{name}.enc1"] = out["enc1"][0].contiguous()
+    feats = out["feats"]
+    for i, (a, b) in enumerate(feats):
+        if large and i != len(feats) - 1:
+            continue
+        t[f"{name}.layer{i}.f0"] = a[0].contiguous()
+        t[f"{name}.layer{i}.f1"] = b[0].contiguous()
+    for i, ((g0, g1), (i0, i1)) in enumerate(zip(out["gammas"], out["indices"])):
+        t[f"{name}.bcas{i}.gamma0"] = g0[0].contiguous()
+        t[f"{name}.bcas{i}.gamma1"] = g1[0].contiguous()
+        t[f"{name}.bcas{i}.idx0"] = i0[0].to(torch.int64).contiguous()
+        t[f"{name}.bcas{i}.idx1"] = i1[0].to(torch.int64).contiguous()
+    if "log_p" in out and not large:
+        t[f"{name}.log_p"] = out["log_p"][0].contiguous()
+    return {k: v.detach().clone().contiguous() for k, v in t.items()}
+
+
+MODELS = {
+    "tiny_makegnn": Config(descriptor_dim=32, heads=4, ica_layers=2, bcas_layers=2,
+                           encoder_channels=[16, 32], encoder_scores=False),
+    "tiny_superglue": Config(descriptor_dim=32, heads=4, ica_layers=3, bcas_layers=0,
+                             encoder_channels=[16, 32], encoder_scores=True),
+}
+
+
+def generate(outdir: str, with_large: bool = True) -> None:
+    os.makedirs(outdir, exist_ok=True)
+    for mi, (mname, cfg) in enumerate(MODELS.items()):
+        gen = torch.Generator().manual_seed(1234 + mi)
+        torch.manual_seed(1234 + mi)
+        model = MaKeGNN(cfg)
+        randomize(model, gen)
+        model.eval()
+        save_model(model, os.path.join(outdir, f"{mname}.safetensors"), name=mname, version="test")
+        tensors: dict[str, torch.Tensor] = {}
+        names = []
+        for ci, (cname, m, n, opts, extra) in enumerate(CASES):
+            large = cname in LARGE
+            if large and (not with_large or cfg.bcas_layers == 0):
+                continue  # the SuperGlue config's 10k case would need a 4x10k^2 attention fixture
+            pgen = torch.Generator().manual_seed(100 * mi + ci)
+            pair = make_pair(pgen, m, n, cfg.descriptor_dim, **extra)
+            out = run_case(model, pair, opts)
+            tensors.update(case_tensors(cname, pair, opts, out, large))
+            names.append(cname)
+            nm = int((out["matches0"] >= 0).sum())
+            print(f"{mname}/{cname}: M={m} N={n} matches={nm}", file=sys.stderr)
+        save_file(tensors, os.path.join(outdir, f"{mname}_cases.safetensors"),
+                  metadata={"cases": json.dumps(names)})
+
+
+def compare(committed: str, fresh: str) -> list[str]:
+    problems = []
+    for fname in sorted(os.listdir(fresh)):
+        a_path, b_path = os.path.join(committed, fname), os.path.join(fresh, fname)
+        if not os.path.exists(a_path):
+            problems.append(f"{fname}: not committed")
+            continue
+        with safe_open(a_path, "pt") as a, safe_open(b_path, "pt") as b:
+            if set(a.keys()) != set(b.keys()):
+                problems.append(f"{fname}: tensor names differ")
+                continue
+            for k in b.keys():
+                ta, tb = a.get_tensor(k), b.get_tensor(k)
+                if ta.shape != tb.shape or ta.dtype != tb.dtype:
+                    problems.append(f"{fname}:{k}: shape/dtype differ")
+                elif ta.is_floating_point():
+                    tol = 1e-5 * max(1.0, float(tb.abs().max()) if tb.numel() else 1.0)
+                    if ta.numel() and float((ta - tb).abs().max()) > tol:
+                        problems.append(f"{fname}:{k}: values differ")
+                elif not torch.equal(ta, tb):
+                    problems.append(f"{fname}:{k}: values differ")
+    return problems
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures"))
+    ap.add_argument("--check", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    if args.check:
+        with tempfile.TemporaryDirectory() as tmp:
+            generate(tmp)
+            problems = compare(args.out, tmp)
+        if problems:
+            print("fixtures differ from the reference:\n  " + "\n  ".join(problems))
+            sys.exit(1)
+        print("fixtures match the reference")
+    else:
+        generate(args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,401 @@
+"""MaKeGNN PyTorch reference model.
+
+Follows ../shared/design/MODEL.md exactly; the Rust engine (src/engine) reproduces this file.
+Every parameter name in ``state_dict()`` is the tensor name in the safetensors weights file
+(see docs/weights.md), so export is 1:1.
+
+Tensors are point-major: features have shape (B, n, D). All images of one batch have the same
+number of keypoints (training pads to a fixed count); inference uses B = 1 and any n >= 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+BN_EPS = 1e-5
+CN_EPS = 1e-3
+NMS_SIGMA = 0.05
+DEFAULT_RATIO = 128.0 / 2000.0
+
+
+@dataclass
+class Config:
+    descriptor_dim: int = 128
+    heads: int = 4
+    ica_layers: int = 3
+    bcas_layers: int = 6
+    encoder_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    encoder_scores: bool = False
+
+    def to_metadata(self) -> dict[str, str]:
+        return {
+            "descriptor_dim": str(self.descriptor_dim),
+            "heads": str(self.heads),
+            "ica_layers": str(self.ica_layers),
+            "bcas_layers": str(self.bcas_layers),
+            "encoder_channels": ",".join(str(c) for c in self.encoder_channels),
+            "encoder_scores": "true" if self.encoder_scores else "false",
+        }
+
+    @staticmethod
+    def from_metadata(meta: dict[str, str]) -> "Config":
+        return Config(
+            descriptor_dim=int(meta["descriptor_dim"]),
+            heads=int(meta["heads"]),
+            ica_layers=int(meta["ica_layers"]),
+            bcas_layers=int(meta["bcas_layers"]),
+            encoder_channels=[int(c) for c in meta["encoder_channels"].split(",") if c],
+            encoder_scores=meta["encoder_scores"] == "true",
+        )
+
+    @staticmethod
+    def paper() -> "Config":
+        return Config()
+
+    @staticmethod
+    def superglue() -> "Config":
+        # SuperGlue architecture: 9 full (self + cross) layers, (x, y, score) encoder.
+        return Config(ica_layers=9, bcas_layers=0, encoder_scores=True)
+
+
+class BatchNorm(nn.BatchNorm1d):
+    """BatchNorm over the channel axis of point-major (B, n, C) tensors."""
+
+    def __init__(self, c: int):
+        super().__init__(c, eps=BN_EPS)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, n, C)
+        return super().forward(x.transpose(1, 2)).transpose(1, 2)
+
+
+class MLP(nn.Module):
+    """Linear layers; BatchNorm + ReLU after every layer except the last."""
+
+    def __init__(self, channels: list[int]):
+        super().__init__()
+        self.lins = nn.ModuleList(nn.Linear(a, b) for a, b in zip(channels[:-1], channels[1:]))
+        self.bns = nn.ModuleList(BatchNorm(c) for c in channels[1:-1])
+        nn.init.zeros_(self.lins[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, lin in enumerate(self.lins):
+            x = lin(x)
+            if i < len(self.bns):
+                x = torch.relu(self.bns[i](x))
+        return x
+
+
+class Attention(nn.Module):
+    """A(X, Y, w) = Merge(softmax(Q K^T / sqrt(d)) (w * V)), heads as contiguous channel blocks."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.merge = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
+        b, n, dim = x.shape
+        m = y.shape[1]
+        h = self.heads
+        d = dim // h
+        q = self.q(x).view(b, n, h, d).transpose(1, 2)  # (B, H, n, d)
+        k = self.k(y).view(b, m, h, d).transpose(1, 2)
+        v = self.v(y)
+        if w is not None:
+            v = v * w.unsqueeze(-1)
+        v = v.view(b, m, h, d).transpose(1, 2)
+        logits = torch.einsum("bhnd,bhmd->bhnm", q, k) / math.sqrt(d)
+        prob = torch.softmax(logits, dim=-1)
+        out = torch.einsum("bhnm,bhmd->bhnd", prob, v)
+        return self.merge(out.transpose(1, 2).reshape(b, n, dim))
+
+
+class Propagation(nn.Module):
+    """G(X, Y, w) = X + MLP(2D, 2D, D)([X || A(X, Y, w)])."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.attn = Attention(dim, heads)
+        self.mlp = MLP([2 * dim, 2 * dim, dim])
+
+    def forward(self, x, y, w=None):
+        return x + self.mlp(torch.cat([x, self.attn(x, y, w)], dim=-1))
+
+
+class ICALayer(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.self_attn = Propagation(dim, heads)
+        self.cross_attn = Propagation(dim, heads)
+
+    def forward(self, f0, f1):
+        s0 = self.self_attn(f0, f0)
+        s1 = self.self_attn(f1, f1)
+        return self.cross_attn(s0, s1), self.cross_attn(s1, s0)
+
+
+def instance_norm(x: torch.Tensor) -> torch.Tensor:
+    """Per (image, channel) normalisation over points, biased variance, no affine."""
+    mean = x.mean(dim=1, keepdim=True)
+    xc = x - mean
+    var = (xc * xc).mean(dim=1, keepdim=True)
+    return xc / torch.sqrt(var + CN_EPS)
+
+
+class CNUnit(nn.Module):
+    """InstanceNorm -> BatchNorm -> ReLU -> Linear."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.bn = BatchNorm(c_in)
+        self.lin = nn.Linear(c_in, c_out)
+
+    def forward(self, x):
+        return self.lin(torch.relu(self.bn(instance_norm(x))))
+
+
+class Predictor(nn.Module):
+    """Matchability predictor: four CN units 3D->3D->D->D->1 plus a 3D->1 linear shortcut."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        chans = [3 * dim, 3 * dim, dim, dim, 1]
+        self.cn = nn.ModuleList(CNUnit(a, b) for a, b in zip(chans[:-1], chans[1:]))
+        self.shortcut = nn.Linear(3 * dim, 1)
+
+    def forward(self, x):  # (B, n, 3D) -> (B, n)
+        y = x
+        for unit in self.cn:
+            y = unit(y)
+        return torch.sigmoid(y + self.shortcut(x)).squeeze(-1)
+
+
+def normalize_keypoints(kpts: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """p' = (p - (W/2, H/2)) / (0.7 * max(W, H)); kpts (B, n, 2), size (B, 2) = (W, H)."""
+    size = size.to(kpts.dtype)
+    center = size / 2
+    scale = 0.7 * size.max(dim=1).values
+    return (kpts - center[:, None, :]) / scale[:, None, None]
+
+
+def nms_radius(p: torch.Tensor) -> float:
+    """0.05 * mean pairwise distance over i != j (float64, row-chunked); 0 when n < 2."""
+    n = p.shape[0]
+    if n < 2:
+        return 0.0
+    p64 = p.to(torch.float64)
+    total = 0.0
+    for s in range(0, n, 2048):
+        total += torch.cdist(p64[s : s + 2048], p64).sum().item()
+    return NMS_SIGMA * total / (n * (n - 1))
+
+
+def num_samples(n: int, ratio: float | None, k: int | None) -> int:
+    if n == 0:
+        return 0
+    if k is None:
+        k = int(math.floor(ratio * n + 0.5))
+    return max(1, min(k, n))
+
+
+def sample_matchable(p: torch.Tensor, gamma: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Radius NMS + top-k with deterministic ties; always returns exactly k indices.
+
+    p (n, 2) normalised coordinates, gamma (n,). A point survives iff no point ranked before it
+    (higher gamma, ties to the lower index) lies strictly within ``radius`` (squared distances
+    compared in float64). Survivors in rank order, then suppressed points in rank order.
+    """
+    n = p.shape[0]
+    g = gamma.detach().to(torch.float64)
+    idx = torch.arange(n)
+    p64 = p.detach().to(torch.float64)
+    r2 = radius * radius
+    survive = torch.ones(n, dtype=torch.bool)
+    if r2 > 0:
+        for s in range(0, n, 1024):
+            ps = p64[s : s + 1024]
+            dx = ps[:, None, 0] - p64[None, :, 0]
+            dy = ps[:, None, 1] - p64[None, :, 1]
+            near = (dx * dx + dy * dy) < r2
+            gs = g[s : s + 1024, None]
+            before = (g[None, :] > gs) | ((g[None, :] == gs) & (idx[None, :] < idx[s : s + 1024, None]))
+            survive[s : s + 1024] = ~(near & before).any(dim=1)
+    # Rank: gamma descending, index ascending (stable sort on -gamma keeps index order).
+    order = torch.sort(-g, stable=True).indices
+    ranked = torch.cat([order[survive[order]], order[~survive[order]]])
+    return ranked[:k]
+
+
+class BCASLayer(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.pred = Predictor(dim)
+
+    def forward(self, f0, f1, g0_prev, g1_prev):
+        fg0 = (torch.softmax(g0_prev, dim=1).unsqueeze(-1) * f0).sum(1)  # (B, D)
+        fg1 = (torch.softmax(g1_prev, dim=1).unsqueeze(-1) * f1).sum(1)
+        n0, n1 = f0.shape[1], f1.shape[1]
+        x0 = torch.cat([f0, fg0[:, None].expand(-1, n0, -1), fg1[:, None].expand(-1, n0, -1)], -1)
+        x1 = torch.cat([f1, fg1[:, None].expand(-1, n1, -1), fg0[:, None].expand(-1, n1, -1)], -1)
+        return self.pred(x0), self.pred(x1)
+
+
+class MKACALayer(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.infuse = Propagation(dim, heads)
+        self.refine = Propagation(dim, heads)
+        self.intra = Propagation(dim, heads)
+        self.inter = Propagation(dim, heads)
+
+    def forward(self, f0, f1, g0, g1, m0, m1):
+        # m0, m1: (B, k) sampled indices.
+        dim = f0.shape[-1]
+        fm0 = torch.gather(f0, 1, m0[..., None].expand(-1, -1, dim))
+        fm1 = torch.gather(f1, 1, m1[..., None].expand(-1, -1, dim))
+        gm0 = torch.gather(g0, 1, m0)
+        gm1 = torch.gather(g1, 1, m1)
+        fm0 = self.refine_pair(self.infuse(fm0, f0, g0))
+        fm1 = self.refine_pair(self.infuse(fm1, f1, g1))
+        h0 = self.intra(f0, fm0, gm0)
+        h1 = self.intra(f1, fm1, gm1)
+        return self.inter(h0, fm1, gm1), self.inter(h1, fm0, gm0)
+
+    def refine_pair(self, fm):
+        return self.refine(fm, fm)
+
+
+def log_sinkhorn(z: torch.Tensor, iters: int) -> torch.Tensor:
+    """Log-domain Sinkhorn with SuperGlue marginals on the (M+1) x (N+1) matrix z (B, M+1, N+1)."""
+    b, m1, n1 = z.shape
+    m, n = m1 - 1, n1 - 1
+    one = z.new_tensor(1.0)
+    ms, ns = (m * one), (n * one)
+    norm = -(ms + ns).log()
+    log_mu = torch.cat([norm.expand(m), ns.log()[None] + norm]).expand(b, -1)
+    log_nu = torch.cat([norm.expand(n), ms.log()[None] + norm]).expand(b, -1)
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    for _ in range(iters):
+        u = log_mu - torch.logsumexp(z + v[:, None, :], dim=2)
+        v = log_nu - torch.logsumexp(z + u[:, :, None], dim=1)
+    return z + u[:, :, None] + v[:, None, :] - norm
+
+
+class MaKeGNN(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        dim = cfg.descriptor_dim
+        assert dim % cfg.heads == 0
+        in_ch = 3 if cfg.encoder_scores else 2
+        self.kenc = MLP([in_ch, *cfg.encoder_channels, dim])
+        self.ica = nn.ModuleList(ICALayer(dim, cfg.heads) for _ in range(cfg.ica_layers))
+        self.bcas = nn.ModuleList(BCASLayer(dim) for _ in range(cfg.bcas_layers))
+        self.mkaca = nn.ModuleList(MKACALayer(dim, cfg.heads) for _ in range(cfg.bcas_layers))
+        self.final_proj = nn.Linear(dim, dim)
+        self.bin_score = nn.Parameter(torch.tensor([1.0]))
+
+    def encode(self, kpts_n, desc, scores):
+        x = kpts_n
+        if self.cfg.encoder_scores:
+            x = torch.cat([kpts_n, scores[..., None]], dim=-1)
+        desc = torch.nn.functional.normalize(desc, p=2.0, dim=-1, eps=1e-12)
+        return desc + self.kenc(x)
+
+    def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
+                sinkhorn_iters: int = 100, threshold: float = 0.2, keep: bool = False) -> dict:
+        """data: kpts0/1 (B, n, 2) pixels, size0/1 (B, 2) = (W, H), desc0/1 (B, n, D),
+        optional scores0/1 (B, n). Returns log_P, matches, scores, gammas (per BCAS layer),
+        sampled indices; with keep=True also the intermediate features."""
+        kp0, kp1 = data["kpts0"], data["kpts1"]
+        b, m, n = kp0.shape[0], kp0.shape[1], kp1.shape[1]
+        out: dict = {"feats": [], "gammas": [], "indices": []}
+        if m == 0 or n == 0:
+            out["matches0"] = kp0.new_full((b, m), -1, dtype=torch.long)
+            out["matches1"] = kp1.new_full((b, n), -1, dtype=torch.long)
+            out["mscores0"] = kp0.new_zeros((b, m))
+            out["mscores1"] = kp1.new_zeros((b, n))
+            out["gamma0"] = kp0.new_zeros((b, m))
+            out["gamma1"] = kp1.new_zeros((b, n))
+            return out
+        p0 = normalize_keypoints(kp0, data["size0"])
+        p1 = normalize_keypoints(kp1, data["size1"])
+        s0 = data.get("scores0")
+        s1 = data.get("scores1")
+        if s0 is None:
+            s0 = kp0.new_ones((b, m))
+        if s1 is None:
+            s1 = kp1.new_ones((b, n))
+        f0 = self.encode(p0, data["desc0"], s0)
+        f1 = self.encode(p1, data["desc1"], s1)
+        if keep:
+            out["enc0"], out["enc1"] = f0, f1
+        for layer in self.ica:
+            f0, f1 = layer(f0, f1)
+            if keep:
+                out["feats"].append((f0, f1))
+        if len(self.bcas) > 0:
+            r0 = [nms_radius(p0[i]) for i in range(b)]
+            r1 = [nms_radius(p1[i]) for i in range(b)]
+            k0 = num_samples(m, ratio, k)
+            k1 = num_samples(n, ratio, k)
+        g0 = f0.new_ones((b, m))
+        g1 = f1.new_ones((b, n))
+        for bcas, mkaca in zip(self.bcas, self.mkaca):
+            g0, g1 = bcas(f0, f1, g0, g1)
+            with torch.no_grad():
+                i0 = torch.stack([sample_matchable(p0[i], g0[i], r0[i], k0) for i in range(b)])
+                i1 = torch.stack([sample_matchable(p1[i], g1[i], r1[i], k1) for i in range(b)])
+            out["gammas"].append((g0, g1))
+            out["indices"].append((i0, i1))
+            f0, f1 = mkaca(f0, f1, g0, g1, i0, i1)
+            if keep:
+                out["feats"].append((f0, f1))
+        md0 = self.final_proj(f0)
+        md1 = self.final_proj(f1)
+        dim = md0.shape[-1]
+        s = torch.einsum("bmd,bnd->bmn", md0, md1) / math.sqrt(dim)
+        z = torch.cat([
+            torch.cat([s, self.bin_score.expand(b, m, 1)], dim=2),
+            self.bin_score.expand(b, 1, n + 1),
+        ], dim=1)
+        log_p = log_sinkhorn(z, sinkhorn_iters)
+        out["log_p"] = log_p
+        out.update(extract_matches(log_p, threshold))
+        if out["gammas"]:
+            out["gamma0"], out["gamma1"] = out["gammas"][-1]
+        else:
+            # SuperGlue config has no BCAS layer: matchability is the probability of not being
+            # assigned to the dustbin.
+            out["gamma0"] = 1 - log_p[:, :-1, -1].exp()
+            out["gamma1"] = 1 - log_p[:, -1, :-1].exp()
+        return out
+
+
+def extract_matches(log_p: torch.Tensor, threshold: float) -> dict:
+    inner = log_p[:, :-1, :-1]
+    max0, idx0 = inner.max(2)
+    max1, idx1 = inner.max(1)
+    ar0 = torch.arange(idx0.shape[1])[None]
+    ar1 = torch.arange(idx1.shape[1])[None]
+    mutual0 = ar0 == idx1.gather(1, idx0)
+    mutual1 = ar1 == idx0.gather(1, idx1)
+    zero = inner.new_tensor(0.0)
+    ms0 = torch.where(mutual0, max0.exp(), zero)
+    ms1 = torch.where(mutual1, ms0.gather(1, idx1), zero)
+    valid0 = mutual0 & (ms0 > threshold)
+    valid1 = mutual1 & valid0.gather(1, idx1)
+    return {
+        "matches0": torch.where(valid0, idx0, idx0.new_tensor(-1)),
+        "matches1": torch.where(valid1, idx1, idx1.new_tensor(-1)),
+        "mscores0": torch.where(valid0, ms0, zero),
+        "mscores1": torch.where(valid1, ms1, zero),
+    }

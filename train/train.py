@@ -1,0 +1,288 @@
+"""Train MaKeGNN (or the SuperGlue-config baseline) on random-homography pairs, on CPU.
+
+    python train/train.py --config paper --steps 4000 --out /work/.cache/runs/makegnn
+    python train/train.py --config paper --steps 4000 --out /work/.cache/runs/makegnn --resume
+
+Losses are MODEL.md's: L = L_match + 5 * sum over BCAS layers of L_cls. Data: train/data.py pairs,
+generated on the fly into a shard cache (``--cache``) interleaved with the steps (one core), each
+pair reused ``--reuse`` times on average. Checkpoints (every ``--ckpt-minutes``) hold model,
+optimizer, step, config, RNG states and the log; ``--resume`` continues exactly (the data
+schedule is a function of the step and every pair is a pure function of its index).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+torch.set_num_threads(1)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import cv2  # noqa: E402
+
+cv2.setNumThreads(1)
+
+import data as D  # noqa: E402
+from export import save_model  # noqa: E402
+from model import Config, MaKeGNN  # noqa: E402
+
+EPS = 1e-6
+
+
+def make_config(name: str) -> Config:
+    return Config.superglue() if name == "superglue" else Config.paper()
+
+
+def to_batch(pairs: list[dict]) -> dict:
+    out = {}
+    for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"]:
+        out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.float32))
+    for k in ["gt_matches0", "gt_matches1"]:
+        out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.int64))
+    size = torch.tensor([[D.WIDTH, D.HEIGHT]] * len(pairs), dtype=torch.float32)
+    out["size0"], out["size1"] = size, size.clone()
+    return out
+
+
+def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> torch.Tensor:
+    """-mean_GT log P_ij - 1/2 mean_{unmatched A} log P_i,dust - 1/2 mean_{unmatched B} log P_dust,j,
+    per pair, averaged over the batch (a term with no members contributes 0)."""
+    losses = []
+    for b in range(log_p.shape[0]):
+        lp = log_p[b]
+        g0, g1 = gt0[b], gt1[b]
+        loss = lp.new_zeros(())
+        pos = torch.nonzero(g0 >= 0).squeeze(1)
+        if len(pos):
+            loss = loss - lp[pos, g0[pos]].mean()
+        un0 = torch.nonzero(g0 == -1).squeeze(1)
+        if len(un0):
+            loss = loss - 0.5 * lp[un0, -1].mean()
+        un1 = torch.nonzero(g1 == -1).squeeze(1)
+        if len(un1):
+            loss = loss - 0.5 * lp[-1, un1].mean()
+        losses.append(loss)
+    return torch.stack(losses).mean()
+
+
+def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """1/2 mean over matchable of -log g + 1/2 mean over non-matchable of -log(1-g); ignored skipped.
+    Pooled over the batch and both images (the caller concatenates them)."""
+    pos, neg = gt >= 0, gt == -1
+    loss = gamma.new_zeros(())
+    if pos.any():
+        loss = loss - 0.5 * torch.log(gamma[pos].clamp_min(EPS)).mean()
+    if neg.any():
+        loss = loss - 0.5 * torch.log((1 - gamma[neg]).clamp_min(EPS)).mean()
+    return loss
+
+
+def compute_loss(out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+    gt0, gt1 = batch["gt_matches0"], batch["gt_matches1"]
+    lm = match_loss(out["log_p"], gt0, gt1)
+    gt_cat = torch.cat([gt0, gt1], 1)
+    lc = [balanced_bce(torch.cat([g0, g1], 1), gt_cat) for g0, g1 in out["gammas"]]
+    lcls = torch.stack(lc).sum() if lc else lm.new_zeros(())
+    return lm + 5 * lcls, {"loss_match": lm.item(), "loss_cls": lcls.item()}
+
+
+def match_counts(pred0: torch.Tensor, gt0: torch.Tensor) -> tuple[int, int, int]:
+    """(correct, predicted with a known label, GT matches): precision = correct / predicted,
+    recall = correct / GT. Predictions on ignored points are not counted."""
+    has = pred0 >= 0
+    known = has & (gt0 != -2)
+    correct = has & (pred0 == gt0)
+    return int(correct.sum()), int(known.sum()), int((gt0 >= 0).sum())
+
+
+def lr_at(args, step: int) -> float:
+    if args.lr_schedule == "constant":
+        return args.lr
+    # linear warm-up for warmup steps, then cosine from lr to lr * lr_min_ratio at --steps
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    t = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
+    return args.lr * (args.lr_min_ratio + (1 - args.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+class Pool:
+    """Growing pool of cached pairs: shards_at(step) shards are available at a step."""
+
+    def __init__(self, args, photos):
+        self.args, self.photos = args, photos
+        self.shards: list[dict] = []
+        self.gen_time = 0.0
+        self.gen_pairs = 0
+
+    def shards_at(self, step: int) -> int:
+        a = self.args
+        return a.init_shards + (step * a.batch) // (D.SHARD * a.reuse)
+
+    def ensure(self, step: int) -> None:
+        while len(self.shards) < self.shards_at(step):
+            s = len(self.shards)
+            t = time.time()
+            existed = os.path.exists(D.shard_path(self.args.cache, s))
+            self.shards.append(D.load_shard(self.args.cache, s, self.args.seed, self.args.n,
+                                            self.photos))
+            if not existed:
+                self.gen_time += time.time() - t
+                self.gen_pairs += D.SHARD
+
+    def get(self, i: int) -> dict:
+        sh = self.shards[i // D.SHARD]
+        j = i % D.SHARD
+        return {k: sh[k][j] for k in D.ARRAY_KEYS}
+
+    def __len__(self):
+        return len(self.shards) * D.SHARD
+
+
+def save_checkpoint(path, model, opt, step, cfg, rng, log, args):
+    ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+          "config": dataclasses.asdict(cfg), "rng_numpy": rng.bit_generator.state,
+          "rng_torch": torch.get_rng_state(), "log": log, "args": vars(args)}
+    tmp = path + ".tmp"
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", choices=["paper", "superglue"], default="paper")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--n", type=int, default=512, help="keypoints per image")
+    ap.add_argument("--k", type=int, default=None, help="sampled points per BCAS layer "
+                    "(default round(n * 128 / 1000))")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--lr-min-ratio", type=float, default=0.1)
+    ap.add_argument("--sinkhorn-iters", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and sampler seed")
+    ap.add_argument("--cache", default=None, help="pair shard dir (default "
+                    "/work/.cache/pairs/n{n}_s{seed})")
+    ap.add_argument("--init-shards", type=int, default=8)
+    ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
+    ap.add_argument("--log-every", type=int, default=25)
+    ap.add_argument("--ckpt-minutes", type=float, default=5.0)
+    ap.add_argument("--export", default=None, help="f16 safetensors snapshot written with "
+                    "each checkpoint (default OUT/latest.safetensors)")
+    ap.add_argument("--name", default="makegnn-rootsift")
+    args = ap.parse_args()
+    if args.cache is None:
+        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}"
+    if args.export is None:
+        args.export = os.path.join(args.out, "latest.safetensors")
+    k = args.k if args.k is not None else max(1, round(args.n * 128 / 1000))
+    os.makedirs(args.out, exist_ok=True)
+    ckpt_path = os.path.join(args.out, "checkpoint.pt")
+    log_path = os.path.join(args.out, "log.jsonl")
+
+    cfg = make_config(args.config)
+    torch.manual_seed(args.seed)
+    model = MaKeGNN(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    rng = np.random.default_rng([args.seed, 987654321])
+    step, log = 0, []
+    if args.resume and os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        assert Config(**ck["config"]) == cfg, "checkpoint config differs from --config"
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, log = ck["step"], ck["log"]
+        rng.bit_generator.state = ck["rng_numpy"]
+        torch.set_rng_state(ck["rng_torch"])
+        with open(log_path, "w") as f:  # the log file is rewritten to match the checkpoint
+            for row in log:
+                f.write(json.dumps(row) + "\n")
+        print(f"resumed from {ckpt_path} at step {step}", flush=True)
+    elif os.path.exists(ckpt_path):
+        sys.exit(f"{ckpt_path} exists: pass --resume or use another --out")
+    else:
+        open(log_path, "w").close()
+
+    photos = D.train_photos()
+    pool = Pool(args, photos)
+    print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
+          flush=True)
+    model.train()
+    from tqdm import tqdm
+
+    bar = tqdm(total=args.steps, initial=step, mininterval=30, dynamic_ncols=False, ncols=100,
+               file=sys.stdout)
+    acc = {"loss": 0.0, "loss_match": 0.0, "loss_cls": 0.0, "n": 0, "correct": 0, "pred": 0,
+           "gt": 0, "skipped": 0}
+    t_last_ckpt = time.time()
+    t_window = time.time()
+    train_time = 0.0
+    while step < args.steps:
+        pool.ensure(step)
+        idx = rng.integers(0, len(pool), args.batch)
+        batch = to_batch([pool.get(int(i)) for i in idx])
+        for g in opt.param_groups:
+            g["lr"] = lr_at(args, step)
+        t0 = time.time()
+        out = model(batch, k=k, sinkhorn_iters=args.sinkhorn_iters)
+        loss, parts = compute_loss(out, batch)
+        opt.zero_grad(set_to_none=True)
+        if torch.isfinite(loss):
+            loss.backward()
+            opt.step()
+        else:
+            acc["skipped"] += 1
+        train_time += time.time() - t0
+        step += 1
+        with torch.no_grad():
+            for pm, gm in [(out["matches0"], batch["gt_matches0"]),
+                           (out["matches1"], batch["gt_matches1"])]:
+                c, p, g = match_counts(pm, gm)
+                acc["correct"] += c
+                acc["pred"] += p
+                acc["gt"] += g
+        acc["loss"] += loss.item()
+        acc["loss_match"] += parts["loss_match"]
+        acc["loss_cls"] += parts["loss_cls"]
+        acc["n"] += 1
+        bar.update(1)
+        if step % args.log_every == 0 or step == args.steps:
+            dt = time.time() - t_window
+            row = {"step": step, "loss": acc["loss"] / acc["n"],
+                   "loss_match": acc["loss_match"] / acc["n"],
+                   "loss_cls": acc["loss_cls"] / acc["n"],
+                   "precision": acc["correct"] / max(1, acc["pred"]),
+                   "recall": acc["correct"] / max(1, acc["gt"]),
+                   "lr": lr_at(args, step - 1), "s_per_step": dt / acc["n"],
+                   "pairs": len(pool), "skipped": acc["skipped"], "time": time.time()}
+            log.append(row)
+            with open(log_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            bar.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                               for k, v in row.items() if k != "time"))
+            acc = {k: 0 if isinstance(v, int) else 0.0 for k, v in acc.items()}
+            t_window = time.time()
+        if (step % args.log_every == 0 and time.time() - t_last_ckpt > args.ckpt_minutes * 60) \
+                or step == args.steps:
+            save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args)
+            save_model(model, args.export, f16=True, name=args.name, version=f"step{step}",
+                       extra={"train_steps": str(step)})
+            t_last_ckpt = time.time()
+            bar.write(f"checkpoint step {step}; model {train_time:.0f}s, data "
+                      f"{pool.gen_time:.0f}s for {pool.gen_pairs} pairs")
+    bar.close()
+    print("done", flush=True)
+
+
+if __name__ == "__main__":
+    main()
