@@ -1,1 +1,283 @@
-fn main() {}
+//! `makegnn`: the MaKeGNN matching server (`serve`) and a weights inspector (`info`).
+
+use clap::{Args, Parser, Subcommand};
+use makegnn::engine::Model;
+use makegnn::service::{self, Limits, ServeConfig};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Parser, Debug)]
+#[command(name = "makegnn", version, about = "MaKeGNN feature matching on CPUs")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run the gRPC matching server.
+    Serve(Box<ServeArgs>),
+    /// Print a weights file's config and metadata.
+    Info {
+        /// The safetensors weights file.
+        weights: PathBuf,
+    },
+}
+
+/// Parse "250us", "20ms", "1.5s", "2m" or a bare number of milliseconds.
+fn parse_duration(s: &str) -> Result<Duration, String> {
+    let s = s.trim();
+    let split = s
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(s.len());
+    let (num, unit) = s.split_at(split);
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration (e.g. 500us, 20ms, 1.5s, 2m)"))?;
+    let secs = match unit.trim() {
+        "us" | "µs" => v * 1e-6,
+        "" | "ms" => v * 1e-3,
+        "s" => v,
+        "m" | "min" => v * 60.0,
+        u => return Err(format!("unknown unit `{u}` in `{s}` (use us, ms, s or m)")),
+    };
+    Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
+}
+
+/// The metrics address, or none (disabled).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct MetricsAddr(Option<SocketAddr>);
+
+/// "off" / "none" / "" disables; anything else is host:port.
+fn parse_metrics_addr(s: &str) -> Result<MetricsAddr, String> {
+    match s.trim() {
+        "" | "off" | "none" | "disabled" => Ok(MetricsAddr(None)),
+        a => a
+            .parse()
+            .map(|a| MetricsAddr(Some(a)))
+            .map_err(|e| format!("`{a}` is not host:port: {e}")),
+    }
+}
+
+#[derive(Args, Debug)]
+struct ServeArgs {
+    /// Weights file (safetensors).
+    #[arg(long, env = "MAKEGNN_WEIGHTS", default_value = "weights/makegnn_rootsift.safetensors")]
+    weights: PathBuf,
+    /// gRPC listen address.
+    #[arg(long, env = "MAKEGNN_ADDR", default_value = "127.0.0.1:50051")]
+    addr: SocketAddr,
+    /// Prometheus /metrics listen address, or "off".
+    #[arg(long, env = "MAKEGNN_METRICS_ADDR", default_value = "127.0.0.1:9464", value_parser = parse_metrics_addr)]
+    metrics_addr: MetricsAddr,
+    /// Worker threads (default: fill the cores with --threads-per-worker threads each).
+    #[arg(long, env = "MAKEGNN_WORKERS")]
+    workers: Option<usize>,
+    /// Threads of each worker's engine pool (default: cores / workers, 1 when neither is set).
+    /// workers x threads-per-worker is clamped to the available cores.
+    #[arg(long, env = "MAKEGNN_THREADS_PER_WORKER")]
+    threads_per_worker: Option<usize>,
+    /// Most keypoints per image.
+    #[arg(long, env = "MAKEGNN_MAX_KEYPOINTS", default_value_t = Limits::default().max_keypoints_per_image)]
+    max_keypoints: usize,
+    /// Admission bound: most keypoints (both images) waiting in the queue.
+    #[arg(long, env = "MAKEGNN_MAX_QUEUED_KEYPOINTS", default_value_t = Limits::default().max_queued_keypoints)]
+    max_queued_keypoints: usize,
+    /// Admission bound: most requests waiting in the queue.
+    #[arg(long, env = "MAKEGNN_MAX_QUEUED_REQUESTS", default_value_t = Limits::default().max_queued_requests)]
+    max_queued_requests: usize,
+    /// Most pairs per batch.
+    #[arg(long, env = "MAKEGNN_MAX_BATCH_PAIRS", default_value_t = Limits::default().max_batch_pairs)]
+    max_batch_pairs: usize,
+    /// Most keypoints per batch.
+    #[arg(long, env = "MAKEGNN_MAX_BATCH_COST", default_value_t = Limits::default().max_batch_cost)]
+    max_batch_cost: usize,
+    /// How long a queued request may wait for its batch to fill (0: dispatch when a worker is free).
+    #[arg(long, env = "MAKEGNN_MAX_QUEUE_DELAY", default_value = "0ms", value_parser = parse_duration)]
+    max_queue_delay: Duration,
+    /// Most requests of one MatchStream in flight at once.
+    #[arg(long, env = "MAKEGNN_STREAM_WINDOW", default_value_t = Limits::default().stream_window)]
+    stream_window: usize,
+    /// Largest gRPC message in bytes (bigger ones get OUT_OF_RANGE).
+    #[arg(long, env = "MAKEGNN_MAX_MESSAGE_BYTES", default_value_t = Limits::default().max_message_bytes)]
+    max_message_bytes: usize,
+    /// Time allowed on SIGTERM/SIGINT to finish queued and in-flight work.
+    #[arg(long, env = "MAKEGNN_DRAIN_TIMEOUT", default_value = "30s", value_parser = parse_duration)]
+    drain_timeout: Duration,
+    /// Keypoints per image of each worker's warm-up forward before reporting SERVING.
+    #[arg(long, env = "MAKEGNN_WARMUP_KEYPOINTS", default_value_t = ServeConfig::default().warmup_keypoints)]
+    warmup_keypoints: usize,
+    /// Log filter (tracing EnvFilter syntax), e.g. "info" or "makegnn=debug".
+    #[arg(long, env = "MAKEGNN_LOG", default_value = "info")]
+    log: String,
+}
+
+fn info(weights: &PathBuf) -> ExitCode {
+    let model = match Model::load(weights) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let (c, i) = (model.config(), model.info());
+    println!("file:             {}", weights.display());
+    println!("name:             {}", i.name);
+    println!("version:          {}", i.version);
+    println!("sha256:           {}", i.file_sha256);
+    println!("descriptor_dim:   {}", c.descriptor_dim);
+    println!("heads:            {}", c.heads);
+    println!("ica_layers:       {}", c.ica_layers);
+    println!("bcas_layers:      {}", c.bcas_layers);
+    println!("encoder_channels: {:?}", c.encoder_channels);
+    println!("encoder_scores:   {}", c.encoder_scores);
+    println!("metadata:");
+    for (k, v) in &i.metadata {
+        println!("  {k} = {v}");
+    }
+    ExitCode::SUCCESS
+}
+
+async fn wait_for_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "SIGINT",
+            },
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for SIGTERM; only SIGINT stops the server");
+                let _ = tokio::signal::ctrl_c().await;
+                "SIGINT"
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "SIGINT"
+    }
+}
+
+fn serve(a: ServeArgs) -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_new(&a.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    let model = match Model::load(&a.weights) {
+        Ok(m) => Arc::new(m),
+        Err(e) => {
+            eprintln!(
+                "error: cannot load weights {}: {e}\n(pass --weights or set MAKEGNN_WEIGHTS)",
+                a.weights.display()
+            );
+            return ExitCode::FAILURE;
+        }
+    };
+    let cfg = ServeConfig {
+        addr: a.addr,
+        metrics_addr: a.metrics_addr.0,
+        workers: a.workers,
+        threads_per_worker: a.threads_per_worker,
+        cores: None,
+        limits: Limits {
+            max_keypoints_per_image: a.max_keypoints,
+            max_queued_keypoints: a.max_queued_keypoints,
+            max_queued_requests: a.max_queued_requests,
+            max_batch_pairs: a.max_batch_pairs,
+            max_batch_cost: a.max_batch_cost,
+            max_queue_delay: a.max_queue_delay,
+            stream_window: a.stream_window,
+            max_message_bytes: a.max_message_bytes,
+            ..Limits::default()
+        },
+        drain_timeout: a.drain_timeout,
+        warmup_keypoints: a.warmup_keypoints,
+    };
+    // The engine runs on its own worker threads; the runtime only does I/O and decoding.
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("makegnn-io")
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    rt.block_on(async move {
+        let server = match service::start(cfg, model).await {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        };
+        tokio::select! {
+            r = server.wait_ready() => {
+                if let Err(e) = r {
+                    eprintln!("error: {e}");
+                    let _ = server.shutdown().await;
+                    return ExitCode::FAILURE;
+                }
+            }
+            sig = wait_for_signal() => {
+                tracing::info!(signal = sig, "signal during warm-up; shutting down");
+                server.shutdown().await;
+                return ExitCode::SUCCESS;
+            }
+        }
+        let sig = wait_for_signal().await;
+        tracing::info!(signal = sig, "shutting down gracefully (a second signal exits now)");
+        tokio::spawn(async {
+            wait_for_signal().await;
+            tracing::warn!("second signal: exiting without finishing the drain");
+            std::process::exit(130);
+        });
+        let report = server.shutdown().await;
+        if !report.clean {
+            tracing::warn!(abandoned = report.abandoned, "drain timed out");
+        }
+        ExitCode::SUCCESS
+    })
+}
+
+fn main() -> ExitCode {
+    match Cli::parse().cmd {
+        Cmd::Serve(a) => serve(*a),
+        Cmd::Info { weights } => info(&weights),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations() {
+        assert_eq!(parse_duration("20ms"), Ok(Duration::from_millis(20)));
+        assert_eq!(parse_duration("1.5s"), Ok(Duration::from_millis(1500)));
+        assert_eq!(parse_duration("250us"), Ok(Duration::from_micros(250)));
+        assert_eq!(parse_duration("7"), Ok(Duration::from_millis(7)));
+        assert!(parse_duration("fast").is_err());
+        assert_eq!(parse_metrics_addr("off"), Ok(MetricsAddr(None)));
+    }
+
+    #[test]
+    fn cli_parses() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+        let cli = Cli::try_parse_from(["makegnn", "serve", "--metrics-addr", "off"]).unwrap();
+        let Cmd::Serve(a) = cli.cmd else { panic!() };
+        assert_eq!(a.metrics_addr, MetricsAddr(None));
+    }
+}

@@ -1,0 +1,112 @@
+//! A thin client over the generated `makegnn.v1.Matcher` stub, plus helpers that pack engine-style
+//! slices into request messages.
+
+pub use crate::service::proto;
+use proto::matcher_client::MatcherClient;
+use std::time::Duration;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Request, Status, Streaming};
+
+/// Largest message the client sends or accepts (the server has its own limit).
+pub const CLIENT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+#[derive(Clone, Debug)]
+pub struct Client {
+    inner: MatcherClient<Channel>,
+}
+
+impl Client {
+    /// Connect to `http://host:port`.
+    pub async fn connect(uri: impl Into<String>) -> Result<Client, tonic::transport::Error> {
+        let channel = Endpoint::from_shared(uri.into())?.connect().await?;
+        Ok(Client::from_channel(channel))
+    }
+
+    pub fn from_channel(channel: Channel) -> Client {
+        Client {
+            inner: MatcherClient::new(channel)
+                .max_decoding_message_size(CLIENT_MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(CLIENT_MAX_MESSAGE_BYTES),
+        }
+    }
+
+    /// The generated stub, for anything this wrapper does not cover.
+    pub fn inner(&mut self) -> &mut MatcherClient<Channel> {
+        &mut self.inner
+    }
+
+    /// Match one pair.
+    pub async fn match_pair(
+        &mut self,
+        req: proto::MatchRequest,
+    ) -> Result<proto::MatchResponse, Status> {
+        Ok(self.inner.r#match(req).await?.into_inner())
+    }
+
+    /// Match one pair with a deadline (sent as `grpc-timeout`; the server answers
+    /// DEADLINE_EXCEEDED when it cannot finish in time).
+    pub async fn match_pair_with_timeout(
+        &mut self,
+        req: proto::MatchRequest,
+        timeout: Duration,
+    ) -> Result<proto::MatchResponse, Status> {
+        let mut r = Request::new(req);
+        r.set_timeout(timeout);
+        Ok(self.inner.r#match(r).await?.into_inner())
+    }
+
+    /// Send many pairs over one stream; answers arrive as they finish, each with its id.
+    pub async fn match_stream(
+        &mut self,
+        requests: impl tokio_stream::Stream<Item = proto::MatchRequest> + Send + 'static,
+    ) -> Result<Streaming<proto::MatchStreamResponse>, Status> {
+        Ok(self.inner.match_stream(requests).await?.into_inner())
+    }
+
+    pub async fn model_info(&mut self) -> Result<proto::ModelInfo, Status> {
+        Ok(self
+            .inner
+            .get_model_info(proto::GetModelInfoRequest {})
+            .await?
+            .into_inner())
+    }
+}
+
+/// An image with float32 descriptors (`descriptors` is n x D row-major).
+pub fn image_f32(
+    keypoints: &[f32],
+    descriptors: &[f32],
+    scores: Option<&[f32]>,
+    width: f32,
+    height: f32,
+) -> proto::Image {
+    let bytes: Vec<u8> = descriptors.iter().flat_map(|v| v.to_le_bytes()).collect();
+    proto::Image {
+        keypoints: keypoints.to_vec(),
+        width,
+        height,
+        descriptors: Some(proto::image::Descriptors::F32Le(bytes)),
+        scores: scores.map(<[f32]>::to_vec).unwrap_or_default(),
+    }
+}
+
+/// An image with float16 descriptors (half the bytes; values are rounded to f16).
+pub fn image_f16(
+    keypoints: &[f32],
+    descriptors: &[f32],
+    scores: Option<&[f32]>,
+    width: f32,
+    height: f32,
+) -> proto::Image {
+    let bytes: Vec<u8> = descriptors
+        .iter()
+        .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+        .collect();
+    proto::Image {
+        keypoints: keypoints.to_vec(),
+        width,
+        height,
+        descriptors: Some(proto::image::Descriptors::F16Le(bytes)),
+        scores: scores.map(<[f32]>::to_vec).unwrap_or_default(),
+    }
+}

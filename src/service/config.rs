@@ -1,0 +1,171 @@
+//! Server configuration (filled from CLI flags by `main.rs`, or directly by tests) and the
+//! resolution of the worker / thread counts against the machine's cores.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+/// Limits on requests, the queue and batches.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limits {
+    /// Most keypoints one image may carry.
+    pub max_keypoints_per_image: usize,
+    /// Admission bound: most keypoints (both images of every request) waiting in the queue.
+    pub max_queued_keypoints: usize,
+    /// Admission bound: most requests waiting in the queue.
+    pub max_queued_requests: usize,
+    /// Most pairs in one batch.
+    pub max_batch_pairs: usize,
+    /// Most keypoints in one batch (a single larger pair still forms a batch of its own).
+    pub max_batch_cost: usize,
+    /// How long the oldest queued request may wait for its batch to fill before the batch is
+    /// dispatched anyway. Zero: dispatch whatever is queued as soon as a worker is free.
+    pub max_queue_delay: Duration,
+    /// Most requests of one MatchStream being processed at once.
+    pub stream_window: usize,
+    /// Largest gRPC message accepted or sent, bytes (bigger ones get OUT_OF_RANGE).
+    pub max_message_bytes: usize,
+    /// Longest request id, bytes.
+    pub max_id_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_keypoints_per_image: 8192,
+            max_queued_keypoints: 262_144,
+            max_queued_requests: 256,
+            max_batch_pairs: 8,
+            max_batch_cost: 16_384,
+            max_queue_delay: Duration::ZERO,
+            stream_window: 32,
+            max_message_bytes: 32 << 20,
+            max_id_bytes: 256,
+        }
+    }
+}
+
+/// Everything `serve` needs besides the model.
+#[derive(Clone, Debug)]
+pub struct ServeConfig {
+    /// gRPC listen address (port 0 picks a free port; see `RunningServer::addr`).
+    pub addr: SocketAddr,
+    /// Prometheus `/metrics` listen address; `None` disables the endpoint.
+    pub metrics_addr: Option<SocketAddr>,
+    /// Worker threads; `None`: derived from the cores and `threads_per_worker`.
+    pub workers: Option<usize>,
+    /// Threads of each worker's rayon pool; `None`: derived from the cores and `workers`.
+    pub threads_per_worker: Option<usize>,
+    /// Cores to plan for; `None`: `std::thread::available_parallelism()`.
+    pub cores: Option<usize>,
+    pub limits: Limits,
+    /// How long a shutdown may take to finish queued and in-flight work.
+    pub drain_timeout: Duration,
+    /// Keypoints per image of the warm-up forward each worker runs before the server reports
+    /// SERVING (0 skips the forward but still marks readiness after the workers start).
+    pub warmup_keypoints: usize,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_addr: Some(SocketAddr::from(([127, 0, 0, 1], 9464))),
+            workers: None,
+            threads_per_worker: None,
+            cores: None,
+            limits: Limits::default(),
+            drain_timeout: Duration::from_secs(30),
+            warmup_keypoints: 256,
+        }
+    }
+}
+
+/// Worker layout after resolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Threads {
+    pub workers: usize,
+    pub threads_per_worker: usize,
+    /// Set when the request was reduced to fit the cores; a human-readable reason.
+    pub clamped: Option<&'static str>,
+}
+
+/// Resolve workers x threads-per-worker against `cores` so the product never exceeds the cores.
+/// Unset values default to fill the cores (workers = cores, 1 thread each, when neither is set:
+/// single-threaded forwards in parallel are the fastest layout on few cores). A request that
+/// would oversubscribe is clamped (and `clamped` says so; the caller logs a warning).
+pub fn resolve_threads(cores: usize, workers: Option<usize>, tpw: Option<usize>) -> Threads {
+    let cores = cores.max(1);
+    let (mut w, mut t) = match (workers, tpw) {
+        (None, None) => (cores, 1),
+        (Some(w), None) => {
+            let w = w.max(1);
+            (w, (cores / w).max(1))
+        }
+        (None, Some(t)) => {
+            let t = t.max(1);
+            ((cores / t).max(1), t)
+        }
+        (Some(w), Some(t)) => (w.max(1), t.max(1)),
+    };
+    let mut clamped = None;
+    if t > cores {
+        t = cores;
+        clamped = Some("threads per worker exceeded the cores");
+    }
+    if w * t > cores {
+        w = (cores / t).max(1);
+        clamped = Some("workers x threads per worker exceeded the cores");
+    }
+    Threads {
+        workers: w,
+        threads_per_worker: t,
+        clamped,
+    }
+}
+
+/// Check the limits for consistency; the message names the offending setting.
+pub fn check_limits(l: &Limits) -> Result<(), String> {
+    let positive = [
+        ("max_keypoints_per_image", l.max_keypoints_per_image),
+        ("max_queued_requests", l.max_queued_requests),
+        ("max_batch_pairs", l.max_batch_pairs),
+        ("max_batch_cost", l.max_batch_cost),
+        ("stream_window", l.stream_window),
+        ("max_message_bytes", l.max_message_bytes),
+    ];
+    for (name, v) in positive {
+        if v == 0 {
+            return Err(format!("{name} must be at least 1"));
+        }
+    }
+    if l.max_queued_keypoints < 2 * l.max_keypoints_per_image {
+        return Err(format!(
+            "max_queued_keypoints ({}) must admit at least one pair of the largest images (2 x {})",
+            l.max_queued_keypoints, l.max_keypoints_per_image
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_never_oversubscribe() {
+        for cores in 1..=16 {
+            for w in [None, Some(0), Some(1), Some(2), Some(3), Some(64)] {
+                for t in [None, Some(0), Some(1), Some(2), Some(5), Some(64)] {
+                    let r = resolve_threads(cores, w, t);
+                    assert!(r.workers >= 1 && r.threads_per_worker >= 1);
+                    assert!(r.workers * r.threads_per_worker <= cores, "{cores} {w:?} {t:?}");
+                }
+            }
+        }
+        let r = resolve_threads(2, None, None);
+        assert_eq!((r.workers, r.threads_per_worker, r.clamped), (2, 1, None));
+        let r = resolve_threads(4, Some(2), None);
+        assert_eq!((r.workers, r.threads_per_worker), (2, 2));
+        assert!(resolve_threads(2, Some(2), Some(2)).clamped.is_some());
+    }
+}

@@ -1,0 +1,347 @@
+//! The `makegnn.v1.Matcher` gRPC handlers: decode and validate, admit, enqueue, await the
+//! worker's answer (bounded by the client's deadline), encode. Every error goes through
+//! [`ServiceError::to_status`].
+
+use super::admission::Admission;
+use super::config::{Limits, Threads};
+use super::deadline::{effective_deadline, Arrival};
+use super::decode::decode_request;
+use super::error::{RejectReason, ServiceError};
+use super::metrics::Metrics;
+use super::proto::{self, matcher_server::Matcher};
+use super::queue::{Job, JobResult, Queue};
+use crate::engine::Model;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinSet;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+/// State shared by the handlers, the workers and the server control.
+#[derive(Debug)]
+pub struct Shared {
+    pub model: Arc<Model>,
+    pub limits: Limits,
+    pub threads: Threads,
+    pub admission: Arc<Admission>,
+    pub queue: Arc<Queue>,
+    pub metrics: Arc<Metrics>,
+    /// Flips to true when draining starts (ends open streams).
+    pub draining: watch::Receiver<bool>,
+}
+
+/// Counts a request as in flight while its handler lives; a handler dropped before answering
+/// (client cancelled) is counted as CANCELLED and pokes the queue so its job is dropped.
+struct InFlight<'a> {
+    shared: &'a Shared,
+    start: Instant,
+    answered: bool,
+}
+
+impl<'a> InFlight<'a> {
+    fn new(shared: &'a Shared, start: Instant) -> Self {
+        shared.metrics.in_flight_inc();
+        InFlight {
+            shared,
+            start,
+            answered: false,
+        }
+    }
+
+    fn answer(&mut self, code: Code) {
+        self.answered = true;
+        self.shared.metrics.on_answered(code, self.start.elapsed());
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        if !self.answered {
+            self.shared
+                .metrics
+                .on_answered(Code::Cancelled, self.start.elapsed());
+            self.shared.queue.poke();
+        }
+        self.shared.metrics.in_flight_dec();
+    }
+}
+
+fn reject_reason(e: &ServiceError) -> Option<RejectReason> {
+    match e {
+        ServiceError::Overloaded { reason, .. } => Some(*reason),
+        ServiceError::InvalidArgument { .. } => Some(RejectReason::Invalid),
+        ServiceError::Draining => Some(RejectReason::Draining),
+        ServiceError::NotReady => Some(RejectReason::NotReady),
+        _ => None,
+    }
+}
+
+fn to_response(id: String, r: JobResult) -> proto::MatchResponse {
+    let o = r.output;
+    proto::MatchResponse {
+        id,
+        matches0: o.matches0,
+        matches1: o.matches1,
+        scores0: o.scores0,
+        scores1: o.scores1,
+        matchability0: o.matchability0,
+        matchability1: o.matchability1,
+        sampled: o
+            .sampled
+            .into_iter()
+            .map(|[a, b]| proto::SampledIndices {
+                indices0: a,
+                indices1: b,
+            })
+            .collect(),
+        timing: Some(proto::Timing {
+            queue_us: r.queue.as_micros() as u64,
+            compute_us: r.compute.as_micros() as u64,
+            batch_size: r.batch_size as u32,
+        }),
+        sinkhorn_iterations: o.sinkhorn_iterations as u32,
+    }
+}
+
+impl Shared {
+    /// One request through validate -> admit -> queue -> (worker) -> response.
+    async fn run_one(
+        &self,
+        req: proto::MatchRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::MatchResponse, ServiceError> {
+        let res = self.run_one_inner(req, deadline).await;
+        if let Err(e) = &res {
+            if let Some(r) = reject_reason(e) {
+                self.metrics.on_rejected(r);
+            }
+            tracing::debug!(error = %e, "request failed");
+        }
+        res
+    }
+
+    async fn run_one_inner(
+        &self,
+        req: proto::MatchRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::MatchResponse, ServiceError> {
+        // Cheap refusals first: no decoding work while draining or warming up.
+        if self.admission.is_draining() {
+            return Err(ServiceError::Draining);
+        }
+        if !self.admission.is_ready() {
+            return Err(ServiceError::NotReady);
+        }
+        let decoded = decode_request(&self.model, &self.limits, req)?;
+        let id = decoded.id.clone();
+        let permit = self.admission.try_admit(decoded.cost())?;
+        let (tx, rx) = oneshot::channel();
+        let job = Job::new(decoded, permit, deadline, tx, tracing::Span::current());
+        self.queue.push(job)?;
+        let answer = match deadline {
+            None => rx.await,
+            Some(d) => {
+                tokio::select! {
+                    r = rx => r,
+                    _ = tokio::time::sleep_until(d.into()) => {
+                        // Dropping `rx` makes the worker skip the job; poke so it goes now.
+                        return Err(ServiceError::DeadlineExceeded {
+                            stage: "waiting for the result",
+                            waited_ms: 0,
+                        });
+                    }
+                }
+            }
+        };
+        let result = answer.map_err(|_| {
+            if self.admission.is_draining() {
+                ServiceError::Draining
+            } else {
+                ServiceError::Internal("the request was dropped by the worker pool".into())
+            }
+        })??;
+        Ok(to_response(id, result))
+    }
+
+    fn model_info(&self) -> proto::ModelInfo {
+        let (cfg, info, l) = (self.model.config(), self.model.info(), &self.limits);
+        proto::ModelInfo {
+            name: info.name.clone(),
+            version: info.version.clone(),
+            content_sha256: info.file_sha256.clone(),
+            descriptor_dim: cfg.descriptor_dim as u32,
+            heads: cfg.heads as u32,
+            ica_layers: cfg.ica_layers as u32,
+            bcas_layers: cfg.bcas_layers as u32,
+            encoder_scores: cfg.encoder_scores,
+            encoder_channels: cfg.encoder_channels.iter().map(|&c| c as u32).collect(),
+            limits: Some(proto::ServerLimits {
+                max_keypoints_per_image: l.max_keypoints_per_image as u32,
+                max_batch_pairs: l.max_batch_pairs as u32,
+                max_batch_cost: l.max_batch_cost as u64,
+                max_queued_keypoints: l.max_queued_keypoints as u64,
+                max_queued_requests: l.max_queued_requests as u32,
+                max_message_bytes: l.max_message_bytes as u64,
+                workers: self.threads.workers as u32,
+                threads_per_worker: self.threads.threads_per_worker as u32,
+                stream_window: l.stream_window as u32,
+                max_queue_delay_us: l.max_queue_delay.as_micros() as u64,
+            }),
+            metadata: info.metadata.clone().into_iter().collect(),
+        }
+    }
+}
+
+fn arrival_and_deadline<T>(req: &Request<T>) -> (Instant, Option<Instant>) {
+    let arrival = req
+        .extensions()
+        .get::<Arrival>()
+        .map_or_else(Instant::now, |a| a.0);
+    (arrival, effective_deadline(arrival, req.metadata()))
+}
+
+/// The tonic service.
+#[derive(Clone, Debug)]
+pub struct MatcherService {
+    shared: Arc<Shared>,
+}
+
+impl MatcherService {
+    pub fn new(shared: Arc<Shared>) -> Self {
+        MatcherService { shared }
+    }
+}
+
+/// One request of a stream, answered in the stream's response type.
+async fn stream_item(
+    shared: Arc<Shared>,
+    req: proto::MatchRequest,
+    deadline: Option<Instant>,
+) -> proto::MatchStreamResponse {
+    let mut guard = InFlight::new(&shared, Instant::now());
+    let id = req.id.clone();
+    let res = shared.run_one(req, deadline).await;
+    guard.answer(res.as_ref().map_or_else(|e| e.code(), |_| Code::Ok));
+    let result = match res {
+        Ok(r) => proto::match_stream_response::Result::Response(r),
+        Err(e) => proto::match_stream_response::Result::Error(proto::Error {
+            code: e.code() as i32,
+            message: e.to_string(),
+        }),
+    };
+    proto::MatchStreamResponse {
+        id,
+        result: Some(result),
+    }
+}
+
+/// Read a stream's requests, keep at most `window` of them in flight, forward the answers.
+async fn drive_stream(
+    shared: Arc<Shared>,
+    mut inbound: Streaming<proto::MatchRequest>,
+    out: mpsc::Sender<Result<proto::MatchStreamResponse, Status>>,
+    deadline: Option<Instant>,
+) {
+    let window = shared.limits.stream_window.max(1);
+    let mut draining = shared.draining.clone();
+    let mut tasks: JoinSet<proto::MatchStreamResponse> = JoinSet::new();
+    let mut reading = true;
+    let mut watch_drain = true;
+    let mut ended_by_drain = false;
+    loop {
+        if !reading && tasks.is_empty() {
+            break;
+        }
+        tokio::select! {
+            biased;
+            _ = out.closed() => return, // client gone: dropping `tasks` aborts them
+            Some(done) = tasks.join_next(), if !tasks.is_empty() => {
+                let item = done.unwrap_or_else(|e| proto::MatchStreamResponse {
+                    id: String::new(),
+                    result: Some(proto::match_stream_response::Result::Error(proto::Error {
+                        code: Code::Internal as i32,
+                        message: ServiceError::Internal(format!("stream task failed: {e}")).to_string(),
+                    })),
+                });
+                if out.send(Ok(item)).await.is_err() {
+                    return;
+                }
+            }
+            changed = draining.changed(), if watch_drain => {
+                watch_drain = false;
+                if changed.is_ok() && *draining.borrow() && reading {
+                    reading = false;
+                    ended_by_drain = true;
+                }
+            }
+            msg = inbound.message(), if reading && tasks.len() < window => {
+                match msg {
+                    Ok(Some(req)) => {
+                        let span = tracing::info_span!("request", rpc = "MatchStream", id = %req.id);
+                        tasks.spawn(stream_item(Arc::clone(&shared), req, deadline).instrument(span));
+                    }
+                    Ok(None) => reading = false,
+                    Err(status) => {
+                        // A broken or oversized message ends the stream with its status.
+                        let _ = out.send(Err(status)).await;
+                        return;
+                    }
+                }
+            }
+        }
+    }
+    if ended_by_drain {
+        let _ = out.send(Err(ServiceError::Draining.to_status())).await;
+    }
+}
+
+#[tonic::async_trait]
+impl Matcher for MatcherService {
+    async fn r#match(
+        &self,
+        request: Request<proto::MatchRequest>,
+    ) -> Result<Response<proto::MatchResponse>, Status> {
+        let (arrival, deadline) = arrival_and_deadline(&request);
+        let req = request.into_inner();
+        let span = tracing::info_span!("request", rpc = "Match", id = %req.id);
+        let shared = &self.shared;
+        async move {
+            let mut guard = InFlight::new(shared, arrival);
+            let res = shared.run_one(req, deadline).await;
+            guard.answer(res.as_ref().map_or_else(|e| e.code(), |_| Code::Ok));
+            res.map(Response::new).map_err(|e| e.to_status())
+        }
+        .instrument(span)
+        .await
+    }
+
+    type MatchStreamStream = ReceiverStream<Result<proto::MatchStreamResponse, Status>>;
+
+    async fn match_stream(
+        &self,
+        request: Request<Streaming<proto::MatchRequest>>,
+    ) -> Result<Response<Self::MatchStreamStream>, Status> {
+        if self.shared.admission.is_draining() {
+            return Err(ServiceError::Draining.to_status());
+        }
+        let (_, deadline) = arrival_and_deadline(&request);
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(self.shared.limits.stream_window.max(1));
+        tokio::spawn(drive_stream(
+            Arc::clone(&self.shared),
+            inbound,
+            tx,
+            deadline,
+        ));
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn get_model_info(
+        &self,
+        _request: Request<proto::GetModelInfoRequest>,
+    ) -> Result<Response<proto::ModelInfo>, Status> {
+        Ok(Response::new(self.shared.model_info()))
+    }
+}

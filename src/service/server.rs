@@ -1,0 +1,397 @@
+//! Assembling and running the server: listeners, health, reflection, metrics endpoint, worker
+//! pool, readiness after warm-up, and the graceful drain on shutdown.
+
+use super::admission::Admission;
+use super::config::{check_limits, resolve_threads, ServeConfig};
+use super::deadline::ArrivalLayer;
+use super::grpc::{MatcherService, Shared};
+use super::metrics::{serve_http, Metrics, StatsSnapshot};
+use super::proto::{self, matcher_server::MatcherServer};
+use super::queue::{BatchPolicy, Queue};
+use super::worker::WorkerPool;
+use crate::engine::Model;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use thiserror::Error;
+use tokio::net::TcpListener;
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
+
+/// The gRPC service name used for per-service health.
+pub const SERVICE_NAME: &str = "makegnn.v1.Matcher";
+
+/// Why the server could not start.
+#[derive(Debug, Error)]
+pub enum StartError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("reflection service: {0}")]
+    Reflection(String),
+    #[error("cannot start worker threads: {0}")]
+    Workers(String),
+    #[error("warm-up failed: {0}")]
+    WarmUp(String),
+}
+
+/// How a shutdown went.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ShutdownReport {
+    /// Every admitted request was answered and every connection closed within the timeout.
+    pub clean: bool,
+    /// Requests still queued or in flight when the drain timeout ran out.
+    pub abandoned: u64,
+    pub stats: StatsSnapshot,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+enum Readiness {
+    Starting,
+    Ready,
+    Failed(String),
+}
+
+/// A started server. Drop it only after [`RunningServer::shutdown`].
+pub struct RunningServer {
+    addr: SocketAddr,
+    metrics_addr: Option<SocketAddr>,
+    shared: Arc<Shared>,
+    health: HealthReporter,
+    drain_tx: watch::Sender<bool>,
+    ready_rx: watch::Receiver<Readiness>,
+    stop_grpc: Option<oneshot::Sender<()>>,
+    stop_metrics: Option<oneshot::Sender<()>>,
+    grpc_task: JoinHandle<Result<(), tonic::transport::Error>>,
+    workers: Option<WorkerPool>,
+    drain_timeout: Duration,
+}
+
+impl std::fmt::Debug for RunningServer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunningServer")
+            .field("addr", &self.addr)
+            .field("metrics_addr", &self.metrics_addr)
+            .finish_non_exhaustive()
+    }
+}
+
+async fn set_health(h: &HealthReporter, status: ServingStatus) {
+    h.set_service_status("", status).await;
+    h.set_service_status(SERVICE_NAME, status).await;
+}
+
+/// Bind the listeners, start serving (NOT_SERVING), start the workers; the server reports
+/// SERVING once every worker has run its warm-up forward (see [`RunningServer::wait_ready`]).
+pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer, StartError> {
+    check_limits(&cfg.limits).map_err(StartError::Config)?;
+    let cores = cfg
+        .cores
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = resolve_threads(cores, cfg.workers, cfg.threads_per_worker);
+    if let Some(why) = threads.clamped {
+        tracing::warn!(
+            cores,
+            requested_workers = ?cfg.workers,
+            requested_threads_per_worker = ?cfg.threads_per_worker,
+            workers = threads.workers,
+            threads_per_worker = threads.threads_per_worker,
+            "{why}; clamped to avoid oversubscribing the cores"
+        );
+    }
+    let limits = cfg.limits.clone();
+    let metrics = Arc::new(Metrics::new());
+    let admission = Admission::new(limits.max_queued_requests, limits.max_queued_keypoints);
+    let queue = Queue::new(
+        BatchPolicy {
+            max_pairs: limits.max_batch_pairs,
+            max_cost: limits.max_batch_cost,
+            max_delay: limits.max_queue_delay,
+        },
+        Arc::clone(&metrics),
+    );
+    let (drain_tx, drain_rx) = watch::channel(false);
+    let shared = Arc::new(Shared {
+        model: Arc::clone(&model),
+        limits: limits.clone(),
+        threads,
+        admission: Arc::clone(&admission),
+        queue: Arc::clone(&queue),
+        metrics: Arc::clone(&metrics),
+        draining: drain_rx,
+    });
+
+    // Listeners first, so a bad address fails before any thread starts.
+    let listener = TcpListener::bind(cfg.addr)
+        .await
+        .map_err(|source| StartError::Bind {
+            addr: cfg.addr,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| StartError::Bind {
+        addr: cfg.addr,
+        source,
+    })?;
+    let (metrics_listener, metrics_addr) = match cfg.metrics_addr {
+        Some(a) => {
+            let l = TcpListener::bind(a)
+                .await
+                .map_err(|source| StartError::Bind { addr: a, source })?;
+            let local = l
+                .local_addr()
+                .map_err(|source| StartError::Bind { addr: a, source })?;
+            (Some(l), Some(local))
+        }
+        None => (None, None),
+    };
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    set_health(&health, ServingStatus::NotServing).await;
+    let reflection = |b: tonic_reflection::server::Builder<'static>| {
+        b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let refl_v1 = reflection(tonic_reflection::server::Builder::configure())
+        .build_v1()
+        .map_err(|e| StartError::Reflection(e.to_string()))?;
+    let refl_v1alpha = reflection(tonic_reflection::server::Builder::configure())
+        .build_v1alpha()
+        .map_err(|e| StartError::Reflection(e.to_string()))?;
+    let matcher = MatcherServer::new(MatcherService::new(Arc::clone(&shared)))
+        .max_decoding_message_size(limits.max_message_bytes)
+        .max_encoding_message_size(limits.max_message_bytes);
+
+    let (stop_grpc, stop_grpc_rx) = oneshot::channel::<()>();
+    let router = tonic::transport::Server::builder()
+        .layer(ArrivalLayer)
+        .add_service(health_service)
+        .add_service(refl_v1)
+        .add_service(refl_v1alpha)
+        .add_service(matcher);
+    let grpc_task = tokio::spawn(router.serve_with_incoming_shutdown(
+        TcpListenerStream::new(listener),
+        async {
+            let _ = stop_grpc_rx.await;
+        },
+    ));
+
+    let stop_metrics = metrics_listener.map(|l| {
+        let (tx, rx) = oneshot::channel::<()>();
+        let m = Arc::clone(&metrics);
+        tokio::spawn(async move {
+            let upkeep = {
+                let m = Arc::clone(&m);
+                async move {
+                    loop {
+                        tokio::time::sleep(Duration::from_secs(5)).await;
+                        m.upkeep();
+                    }
+                }
+            };
+            tokio::select! {
+                _ = serve_http(l, m, async { let _ = rx.await; }) => {}
+                _ = upkeep => {}
+            }
+        });
+        tx
+    });
+
+    // Workers: each warms up, then reports; readiness flips when all have.
+    let (wtx, wrx) = std::sync::mpsc::channel();
+    let workers = WorkerPool::spawn(
+        threads.workers,
+        threads.threads_per_worker,
+        Arc::clone(&model),
+        Arc::clone(&queue),
+        Arc::clone(&metrics),
+        cfg.warmup_keypoints,
+        wtx,
+    )
+    .map_err(|e| StartError::Workers(e.to_string()))?;
+    let (ready_tx, ready_rx) = watch::channel(Readiness::Starting);
+    {
+        let (health, admission, n) = (health.clone(), Arc::clone(&admission), threads.workers);
+        tokio::spawn(async move {
+            let t0 = Instant::now();
+            let outcome = tokio::task::spawn_blocking(move || {
+                for _ in 0..n {
+                    match wrx.recv() {
+                        Ok(Ok(())) => {}
+                        Ok(Err(e)) => return Err(e),
+                        Err(_) => return Err("a worker exited during warm-up".to_string()),
+                    }
+                }
+                Ok(())
+            })
+            .await
+            .unwrap_or_else(|e| Err(format!("warm-up task failed: {e}")));
+            match outcome {
+                Ok(()) => {
+                    if !admission.is_draining() {
+                        admission.set_ready();
+                        set_health(&health, ServingStatus::Serving).await;
+                    }
+                    tracing::info!(
+                        warmup_ms = t0.elapsed().as_millis() as u64,
+                        "model warmed up; SERVING"
+                    );
+                    let _ = ready_tx.send(Readiness::Ready);
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "warm-up failed; staying NOT_SERVING");
+                    let _ = ready_tx.send(Readiness::Failed(e));
+                }
+            }
+        });
+    }
+    tracing::info!(
+        %addr,
+        metrics = ?metrics_addr,
+        workers = threads.workers,
+        threads_per_worker = threads.threads_per_worker,
+        model = %model.info().name,
+        version = %model.info().version,
+        "listening"
+    );
+    Ok(RunningServer {
+        addr,
+        metrics_addr,
+        shared,
+        health,
+        drain_tx,
+        ready_rx,
+        stop_grpc: Some(stop_grpc),
+        stop_metrics,
+        grpc_task,
+        workers: Some(workers),
+        drain_timeout: cfg.drain_timeout,
+    })
+}
+
+impl RunningServer {
+    /// The bound gRPC address.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The bound `/metrics` address, if enabled.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_addr
+    }
+
+    pub fn stats(&self) -> StatsSnapshot {
+        self.shared.metrics.snapshot()
+    }
+
+    /// The Prometheus text of this server's metrics.
+    pub fn render_metrics(&self) -> String {
+        self.shared.metrics.render()
+    }
+
+    /// Wait until the warm-up has finished (SERVING) or failed.
+    pub async fn wait_ready(&self) -> Result<(), StartError> {
+        let mut rx = self.ready_rx.clone();
+        loop {
+            match &*rx.borrow_and_update() {
+                Readiness::Ready => return Ok(()),
+                Readiness::Failed(e) => return Err(StartError::WarmUp(e.clone())),
+                Readiness::Starting => {}
+            }
+            if rx.changed().await.is_err() {
+                return Err(StartError::WarmUp("warm-up task ended".into()));
+            }
+        }
+    }
+
+    /// First step of a shutdown, also usable alone: stop admitting (UNAVAILABLE), report
+    /// NOT_SERVING, end open streams once their in-flight requests are answered, and dispatch
+    /// everything queued without waiting for batches to fill. Listeners stay open.
+    pub async fn begin_drain(&self) {
+        if self.shared.admission.is_draining() {
+            return;
+        }
+        tracing::info!("draining: admitting nothing new");
+        self.shared.admission.start_draining();
+        set_health(&self.health, ServingStatus::NotServing).await;
+        let _ = self.drain_tx.send(true);
+        self.shared.queue.flush();
+    }
+
+    /// Graceful shutdown: drain (see [`RunningServer::begin_drain`]), wait for every admitted
+    /// request to be answered, stop the workers and close the listeners, all within the drain
+    /// timeout.
+    pub async fn shutdown(mut self) -> ShutdownReport {
+        let t0 = Instant::now();
+        let until = t0 + self.drain_timeout;
+        self.begin_drain().await;
+        let shared = Arc::clone(&self.shared);
+        let pending = move || {
+            let s = shared.metrics.snapshot();
+            s.queued + s.in_flight
+        };
+        while pending() > 0 && Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let abandoned = pending();
+        // Workers exit once the queue is empty; join them off the runtime.
+        self.shared.queue.close();
+        let mut clean = abandoned == 0;
+        if let Some(w) = self.workers.take() {
+            let join = tokio::task::spawn_blocking(move || w.join());
+            let left = until.saturating_duration_since(Instant::now());
+            if tokio::time::timeout(left.max(Duration::from_millis(10)), join)
+                .await
+                .is_err()
+            {
+                tracing::warn!("workers still busy at the drain timeout");
+                clean = false;
+            }
+        }
+        if let Some(tx) = self.stop_grpc.take() {
+            let _ = tx.send(());
+        }
+        if let Some(tx) = self.stop_metrics.take() {
+            let _ = tx.send(());
+        }
+        // tonic waits for every connection to close; bound that by the drain timeout.
+        let left = until.saturating_duration_since(Instant::now());
+        match tokio::time::timeout(left.max(Duration::from_millis(10)), &mut self.grpc_task).await
+        {
+            Ok(Ok(Ok(()))) => {}
+            Ok(Ok(Err(e))) => {
+                tracing::warn!(error = %e, "gRPC server ended with an error");
+                clean = false;
+            }
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "gRPC server task failed");
+                clean = false;
+            }
+            Err(_) => {
+                tracing::warn!("connections still open at the drain timeout; closing them");
+                self.grpc_task.abort();
+                clean = false;
+            }
+        }
+        let stats = self.stats();
+        tracing::info!(
+            clean,
+            abandoned,
+            drain_ms = t0.elapsed().as_millis() as u64,
+            computed = stats.computed,
+            "shut down"
+        );
+        ShutdownReport {
+            clean,
+            abandoned,
+            stats,
+        }
+    }
+}

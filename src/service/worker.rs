@@ -1,0 +1,205 @@
+//! The worker pool: dedicated OS threads (not tokio threads), each owning an engine
+//! [`Workspace`] and a rayon pool of `threads_per_worker` threads. A worker takes a batch from
+//! the queue and runs its pairs one after another with `pool.install(|| model.forward(..))`;
+//! every pair is computed independently, so its output does not depend on the batch. Before each
+//! pair it re-checks that the client is still waiting and the deadline has not passed. A panic
+//! inside the engine fails only that request (INTERNAL); the worker gets a fresh workspace and
+//! carries on.
+
+use super::error::ServiceError;
+use super::metrics::Metrics;
+use super::queue::{Batch, JobResult, Queue};
+use crate::engine::{ImageInput, MatchOptions, Model, Workspace};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+pub struct WorkerPool {
+    handles: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for WorkerPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WorkerPool")
+            .field("workers", &self.handles.len())
+            .finish()
+    }
+}
+
+/// A deterministic synthetic pair (`n` keypoints per image in a 640 x 480 image, unit-norm
+/// descriptors) for the warm-up forward.
+pub fn synthetic_image(dim: usize, n: usize, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut next = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 40) as f32) / ((1u64 << 24) as f32)
+    };
+    let mut kp = Vec::with_capacity(2 * n);
+    for _ in 0..n {
+        kp.push(next() * 640.0);
+        kp.push(next() * 480.0);
+    }
+    let mut desc = Vec::with_capacity(n * dim);
+    for _ in 0..n {
+        let row: Vec<f32> = (0..dim).map(|_| next() - 0.5).collect();
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+        desc.extend(row.iter().map(|v| v / norm));
+    }
+    let scores = (0..n).map(|_| 0.5 + 0.5 * next()).collect();
+    (kp, desc, scores)
+}
+
+fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize) {
+    if n == 0 {
+        return;
+    }
+    let dim = model.config().descriptor_dim;
+    let (k0, d0, s0) = synthetic_image(dim, n, 1);
+    let (k1, d1, s1) = synthetic_image(dim, n, 2);
+    let a = ImageInput {
+        keypoints: &k0,
+        descriptors: &d0,
+        scores: Some(&s0),
+        width: 640.0,
+        height: 480.0,
+    };
+    let b = ImageInput {
+        keypoints: &k1,
+        descriptors: &d1,
+        scores: Some(&s1),
+        width: 640.0,
+        height: 480.0,
+    };
+    let opts = MatchOptions::default();
+    let _ = pool.install(|| model.forward(ws, &a, &b, &opts));
+}
+
+fn run_batch(
+    model: &Model,
+    ws: &mut Workspace,
+    pool: &rayon::ThreadPool,
+    metrics: &Metrics,
+    batch: Batch,
+) {
+    let size = batch.jobs.len();
+    for job in batch.jobs {
+        let start = Instant::now();
+        if job.cancelled() {
+            metrics.on_skipped_cancelled();
+            job.span
+                .in_scope(|| tracing::debug!("client went away; skipped"));
+            continue;
+        }
+        if job.expired(start) {
+            metrics.on_skipped_deadline();
+            job.answer_deadline("before compute");
+            continue;
+        }
+        let queue = start.duration_since(job.enqueued);
+        let [a, b] = &job.req.images;
+        let (a, b, opts) = (a.as_input(), b.as_input(), &job.req.options);
+        let res = catch_unwind(AssertUnwindSafe(|| {
+            pool.install(|| model.forward(ws, &a, &b, opts))
+        }));
+        let compute = start.elapsed();
+        let answer = match res {
+            Ok(Ok(output)) => {
+                metrics.on_computed(queue, compute);
+                Ok(JobResult {
+                    output,
+                    queue,
+                    compute,
+                    batch_size: size,
+                })
+            }
+            Ok(Err(e)) => Err(ServiceError::from(e)),
+            Err(panic) => {
+                let msg = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                job.span
+                    .in_scope(|| tracing::error!(panic = %msg, "engine panicked; worker recovered"));
+                *ws = Workspace::default();
+                Err(ServiceError::Internal("the engine failed on this request".into()))
+            }
+        };
+        job.span.in_scope(|| {
+            tracing::debug!(
+                queue_us = queue.as_micros() as u64,
+                compute_us = compute.as_micros() as u64,
+                batch_size = size,
+                "pair done"
+            )
+        });
+        // The client may have gone while we computed; nothing to do then.
+        let _ = job.reply.send(answer);
+    }
+}
+
+impl WorkerPool {
+    /// Start `workers` threads. Each reports on `ready` once its pool is built and its warm-up
+    /// forward has run (or why it could not start).
+    pub fn spawn(
+        workers: usize,
+        threads_per_worker: usize,
+        model: Arc<Model>,
+        queue: Arc<Queue>,
+        metrics: Arc<Metrics>,
+        warmup_keypoints: usize,
+        ready: mpsc::Sender<Result<(), String>>,
+    ) -> std::io::Result<WorkerPool> {
+        let mut handles = Vec::with_capacity(workers);
+        for w in 0..workers {
+            let (model, queue, metrics, ready) = (
+                Arc::clone(&model),
+                Arc::clone(&queue),
+                Arc::clone(&metrics),
+                ready.clone(),
+            );
+            let h = std::thread::Builder::new()
+                .name(format!("makegnn-worker-{w}"))
+                .spawn(move || {
+                    let pool = match rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads_per_worker)
+                        .thread_name(move |i| format!("makegnn-w{w}-t{i}"))
+                        .build()
+                    {
+                        Ok(p) => p,
+                        Err(e) => {
+                            let _ = ready.send(Err(format!("worker {w}: thread pool: {e}")));
+                            return;
+                        }
+                    };
+                    let mut ws = Workspace::default();
+                    let warm = catch_unwind(AssertUnwindSafe(|| {
+                        warm_up(&model, &mut ws, &pool, warmup_keypoints)
+                    }));
+                    if warm.is_err() {
+                        let _ = ready.send(Err(format!("worker {w}: warm-up forward panicked")));
+                        return;
+                    }
+                    let _ = ready.send(Ok(()));
+                    drop(ready);
+                    while let Some(batch) = queue.next_batch() {
+                        run_batch(&model, &mut ws, &pool, &metrics, batch);
+                    }
+                    tracing::debug!(worker = w, "worker stopped");
+                })?;
+            handles.push(h);
+        }
+        Ok(WorkerPool { handles })
+    }
+
+    /// Wait for every worker to exit (after `Queue::close`).
+    pub fn join(self) {
+        for h in self.handles {
+            let _ = h.join();
+        }
+    }
+}
