@@ -212,8 +212,11 @@ def estimate_pose(n0, n1, K0, K1, thresh=1.0, conf=0.99999):
     if len(n0) < 5:
         return None
     f = np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh / f, prob=conf,
-                                   method=cv2.RANSAC)
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh / f, prob=conf,
+                                       method=cv2.RANSAC)
+    except cv2.error:  # degenerate sample (e.g. all matches on a line)
+        return None
     if E is None:
         return None
     best, ret = 0, None

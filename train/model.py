@@ -303,6 +303,23 @@ class MaKeGNN(nn.Module):
         self.final_proj = nn.Linear(dim, dim)
         self.bin_score = nn.Parameter(torch.tensor([1.0]))
 
+    @torch.no_grad()
+    def init_for_matching(self, proj_scale: float = 14.0) -> None:
+        """Training initialisation (not part of the architecture): every residual branch starts
+        at zero (the last linear layer of the encoder and of each G's MLP is zero-initialised,
+        weights as well as biases) and the final projection is a scaled identity. The untrained
+        network then is the identity on L2-normalised descriptors, so S starts as a scaled
+        cosine similarity and Sinkhorn as a soft mutual nearest neighbour; training refines it.
+        On a CPU budget of a few thousand steps this head start is what makes training useful.
+        """
+        nn.init.zeros_(self.kenc.lins[-1].weight)
+        for mod in self.modules():
+            if isinstance(mod, Propagation):
+                nn.init.zeros_(mod.mlp.lins[-1].weight)
+        dim = self.cfg.descriptor_dim
+        self.final_proj.weight.copy_(proj_scale * torch.eye(dim))
+        nn.init.zeros_(self.final_proj.bias)
+
     def encode(self, kpts_n, desc, scores):
         x = kpts_n
         if self.cfg.encoder_scores:

@@ -166,6 +166,9 @@ def main() -> None:
                     "(default round(n * 128 / 1000))")
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--init", choices=["matching", "default"], default="matching",
+                    help="matching: residual branches zero, final projection 14 x identity "
+                         "(model.MaKeGNN.init_for_matching); default: PyTorch's init")
     ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--lr-min-ratio", type=float, default=0.1)
@@ -193,6 +196,8 @@ def main() -> None:
     cfg = make_config(args.config)
     torch.manual_seed(args.seed)
     model = MaKeGNN(cfg)
+    if args.init == "matching":
+        model.init_for_matching(14.0)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     rng = np.random.default_rng([args.seed, 987654321])
     step, log = 0, []

@@ -21,6 +21,23 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
+    /// The paper's configuration for RootSIFT: D = 128, 4 heads, L1 = 3, L2 = 6.
+    pub fn paper() -> Self {
+        ModelConfig {
+            descriptor_dim: 128,
+            heads: 4,
+            ica_layers: 3,
+            bcas_layers: 6,
+            encoder_channels: vec![32, 64, 128, 256],
+            encoder_scores: false,
+        }
+    }
+
+    /// The SuperGlue architecture: 9 full layers, (x, y, score) encoder.
+    pub fn superglue() -> Self {
+        ModelConfig { ica_layers: 9, bcas_layers: 0, encoder_scores: true, ..Self::paper() }
+    }
+
     pub fn head_dim(&self) -> usize {
         self.descriptor_dim / self.heads
     }

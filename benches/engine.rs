@@ -1,0 +1,323 @@
+//! Engine benchmark: per-pair latency, achieved GFLOP/s, fraction of measured GEMM throughput,
+//! stage breakdown and peak heap memory, for the paper config and the SuperGlue config, on 1 and
+//! 2 threads. Release build:
+//!
+//!     cargo bench --bench engine -- [--sizes 512,1024,2048,4096,10000] [--threads 1,2]
+//!                                   [--reps 5] [--out docs/bench_engine.md]
+//!
+//! Weights are random (PyTorch-style init) at full size: speed does not depend on the values,
+//! except through Sinkhorn early stopping, which the table reports (iterations run).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+use makegnn::engine::weights::random_weights;
+use makegnn::engine::{ImageInput, MatchOptions, Model, ModelConfig, SinkhornKind, Workspace};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+/// Counts live heap bytes and their peak.
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let p = unsafe { System.alloc(l) };
+        if !p.is_null() {
+            let now = LIVE.fetch_add(l.size(), Ordering::Relaxed) + l.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) };
+        LIVE.fetch_sub(l.size(), Ordering::Relaxed);
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
+        let q = unsafe { System.realloc(p, l, new) };
+        if !q.is_null() {
+            if new > l.size() {
+                let now = LIVE.fetch_add(new - l.size(), Ordering::Relaxed) + new - l.size();
+                PEAK.fetch_max(now, Ordering::Relaxed);
+            } else {
+                LIVE.fetch_sub(l.size() - new, Ordering::Relaxed);
+            }
+        }
+        q
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// A synthetic pair: B sees a shifted, noisy copy of 70% of A's keypoints.
+fn pair(n: usize, dim: usize, seed: u64) -> [(Vec<f32>, Vec<f32>, Vec<f32>); 2] {
+    let mut r = Rng(seed * 2654435761 + 17);
+    let kp0: Vec<f32> = (0..n).flat_map(|_| [r.next() * 639.0, r.next() * 479.0]).collect();
+    let d0: Vec<f32> = (0..n * dim).map(|_| r.next()).collect();
+    let mut kp1 = kp0.clone();
+    let mut d1 = d0.clone();
+    for i in 0..n {
+        if i % 10 < 7 {
+            kp1[2 * i] = (kp1[2 * i] + 5.0 + r.next()).min(639.0);
+            kp1[2 * i + 1] = (kp1[2 * i + 1] - 3.0 + r.next()).max(0.0);
+            for v in &mut d1[i * dim..(i + 1) * dim] {
+                *v += 0.2 * r.next();
+            }
+        } else {
+            kp1[2 * i] = r.next() * 639.0;
+            kp1[2 * i + 1] = r.next() * 479.0;
+            for v in &mut d1[i * dim..(i + 1) * dim] {
+                *v = r.next();
+            }
+        }
+    }
+    let s: Vec<f32> = (0..n).map(|_| r.next()).collect();
+    [(kp0, d0, s.clone()), (kp1, d1, s)]
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// GEMM throughput in GFLOP/s for the engine's dominant shapes, with `threads` threads, both as
+/// one faer-parallel GEMM and as independent single-threaded GEMMs (how the engine runs); the
+/// better of the two is the machine's throughput for that shape.
+fn gemm_gflops(threads: usize, pool: &rayon::ThreadPool) -> (f64, f64) {
+    let shapes = [(2048usize, 128usize, 128usize), (2048, 32, 1024)]; // projection, logits
+    let mut best = [0.0f64; 2];
+    for (si, &(m, k, n)) in shapes.iter().enumerate() {
+        let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.1);
+        let b = Mat::<f32>::from_fn(k, n, |i, j| ((i * 5 + j) % 11) as f32 * 0.1);
+        let mut cs: Vec<Mat<f32>> = (0..threads).map(|_| Mat::<f32>::zeros(m, n)).collect();
+        let flops = 2.0 * (m * n * k) as f64;
+        for mode in 0..2 {
+            let mut times = Vec::new();
+            for _ in 0..15 {
+                let t = Instant::now();
+                if mode == 0 {
+                    let par = if threads == 1 { Par::Seq } else { Par::rayon(threads) };
+                    pool.install(|| matmul(cs[0].as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, par));
+                    times.push(flops / t.elapsed().as_secs_f64());
+                } else {
+                    pool.install(|| {
+                        use rayon::prelude::*;
+                        cs.par_iter_mut().for_each(|c| {
+                            matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, Par::Seq)
+                        })
+                    });
+                    times.push(threads as f64 * flops / t.elapsed().as_secs_f64());
+                }
+            }
+            best[si] = best[si].max(median(&mut times) / 1e9);
+        }
+    }
+    (best[0], best[1])
+}
+
+struct Row {
+    config: &'static str,
+    n: usize,
+    threads: usize,
+    ms: f64,
+    gflop: f64,
+    gflops: f64,
+    frac: f64,
+    peak_mb: f64,
+    iters: usize,
+    stages: [f64; 5],
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let list = |s: String| s.split(',').filter_map(|x| x.trim().parse::<usize>().ok()).collect::<Vec<_>>();
+    let sizes = get("--sizes").map(list).unwrap_or_else(|| vec![512, 1024, 2048, 4096, 10000]);
+    let threads = get("--threads").map(list).unwrap_or_else(|| vec![1, 2]);
+    let reps: usize = get("--reps").and_then(|s| s.parse().ok()).unwrap_or(5);
+    let out_path = get("--out").unwrap_or_else(|| "docs/bench_engine.md".to_string());
+
+    let configs: [(&'static str, ModelConfig); 2] = [("MaKeGNN", ModelConfig::paper()), ("SuperGlue", ModelConfig::superglue())];
+    let models: Vec<Model> =
+        configs.iter().map(|(_, c)| Model::from_bytes(&random_weights(c, 42)).expect("random weights load")).collect();
+    let opts = MatchOptions::default();
+    let mut rows: Vec<Row> = Vec::new();
+    let mut gemm = Vec::new();
+    let mut sink_rows = Vec::new();
+    for &t in &threads {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().expect("pool");
+        let g = gemm_gflops(t, &pool);
+        eprintln!("threads {t}: GEMM {:.1} GFLOP/s (N x 128 x 128), {:.1} GFLOP/s (N x 32 x 1024)", g.0, g.1);
+        gemm.push((t, g));
+        for (ci, (cname, cfg)) in configs.iter().enumerate() {
+            let model = &models[ci];
+            for &n in &sizes {
+                let p = pair(n, cfg.descriptor_dim, n as u64);
+                let img = |s: usize| ImageInput {
+                    keypoints: &p[s].0,
+                    descriptors: &p[s].1,
+                    scores: Some(&p[s].2),
+                    width: 640.0,
+                    height: 480.0,
+                };
+                let (a, b) = (img(0), img(1));
+                let mut ws = Workspace::default();
+                let warm = pool.install(|| model.forward(&mut ws, &a, &b, &opts)).expect("forward");
+                let r = if n >= 4096 { reps.min(3) } else { reps };
+                let mut times = Vec::new();
+                let mut stages = vec![Vec::new(); 5];
+                let mut peak = 0usize;
+                let mut iters = warm.sinkhorn_iterations;
+                for rep in 0..r {
+                    // First rep measures peak memory from a cold workspace; later reps reuse it.
+                    let mut cold = Workspace::default();
+                    let wsr = if rep == 0 { &mut cold } else { &mut ws };
+                    let base = LIVE.load(Ordering::Relaxed);
+                    PEAK.store(base, Ordering::Relaxed);
+                    let t0 = Instant::now();
+                    let out = pool.install(|| model.forward(wsr, &a, &b, &opts)).expect("forward");
+                    let dt = t0.elapsed().as_secs_f64();
+                    if rep == 0 {
+                        peak = PEAK.load(Ordering::Relaxed) - base;
+                        continue;
+                    }
+                    times.push(dt);
+                    iters = out.sinkhorn_iterations;
+                    let s = &out.times;
+                    for (k, d) in [s.encoder, s.ica, s.bcas, s.mkaca, s.matching].iter().enumerate() {
+                        stages[k].push(d.as_secs_f64() * 1e3);
+                    }
+                }
+                let ms = median(&mut times) * 1e3;
+                let flops = model.flops(n, n, &opts, iters);
+                let gflops = flops / (ms * 1e6);
+                let peak_gemm = g.0.max(g.1);
+                let mut st = [0.0; 5];
+                for k in 0..5 {
+                    st[k] = median(&mut stages[k]);
+                }
+                eprintln!(
+                    "{cname:9} n={n:5} t={t}: {ms:9.1} ms  {:8.1} GFLOP  {gflops:6.1} GFLOP/s  {:4.0}% of GEMM  peak {:7.1} MiB  sinkhorn iters {iters}",
+                    flops / 1e9,
+                    100.0 * gflops / peak_gemm,
+                    peak as f64 / (1 << 20) as f64
+                );
+                rows.push(Row {
+                    config: cname,
+                    n,
+                    threads: t,
+                    ms,
+                    gflop: flops / 1e9,
+                    gflops,
+                    frac: gflops / peak_gemm,
+                    peak_mb: peak as f64 / (1 << 20) as f64,
+                    iters,
+                    stages: st,
+                });
+                if ci == 0 && n == 2048 {
+                    // Sinkhorn variants on the same pair: scaling form vs the log-domain loop.
+                    let mut o = opts.clone();
+                    o.sinkhorn_tol = 0.0;
+                    let mut tm = Vec::new();
+                    let mut matches = Vec::new();
+                    for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
+                        let mut ts = Vec::new();
+                        for _ in 0..3 {
+                            let out = pool.install(|| model.forward_unchecked(&mut ws, &a, &b, &o, kind));
+                            ts.push(out.times.matching.as_secs_f64() * 1e3);
+                            matches = out.matches0.clone();
+                        }
+                        tm.push((median(&mut ts), matches.clone()));
+                    }
+                    let early = pool.install(|| model.forward(&mut ws, &a, &b, &opts)).expect("forward");
+                    sink_rows.push((
+                        t,
+                        tm[0].0,
+                        tm[1].0,
+                        early.times.matching.as_secs_f64() * 1e3,
+                        early.sinkhorn_iterations,
+                        tm[0].1 == tm[1].1 && early.matches0 == tm[1].1,
+                    ));
+                }
+            }
+        }
+    }
+    let mut md = String::new();
+    let _ = writeln!(md, "<!-- written by: cargo bench --bench engine -- {} -->", args[1..].join(" "));
+    let _ = writeln!(md, "| threads | GEMM N x 128 x 128 (GFLOP/s) | GEMM N x 32 x 1024 (GFLOP/s) |\n|---|---|---|");
+    for (t, g) in &gemm {
+        let _ = writeln!(md, "| {t} | {:.1} | {:.1} |", g.0, g.1);
+    }
+    let _ = writeln!(
+        md,
+        "\n| config | keypoints | threads | median ms | GFLOP | GFLOP/s | of GEMM peak | FLOP-bound ms | ratio to FLOP-bound | peak heap MiB | Sinkhorn iters | encoder / ICA / BCAS / MKACA / matching ms |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for r in &rows {
+        let g = gemm.iter().find(|(t, _)| *t == r.threads).map(|(_, g)| g.0.max(g.1)).unwrap_or(1.0);
+        let bound_ms = r.gflop / g * 1e3;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.0}% | {:.1} | {:.2}x | {:.1} | {} | {:.1} / {:.1} / {:.1} / {:.1} / {:.1} |",
+            r.config,
+            r.n,
+            r.threads,
+            r.ms,
+            r.gflop,
+            r.gflops,
+            100.0 * r.frac,
+            bound_ms,
+            r.ms / bound_ms,
+            r.peak_mb,
+            r.iters,
+            r.stages[0],
+            r.stages[1],
+            r.stages[2],
+            r.stages[3],
+            r.stages[4]
+        );
+    }
+    let _ = writeln!(md, "\n| keypoints | threads | MaKeGNN ms | SuperGlue ms | MaKeGNN / SuperGlue time | MaKeGNN MiB | SuperGlue MiB |\n|---|---|---|---|---|---|---|");
+    for r in rows.iter().filter(|r| r.config == "MaKeGNN") {
+        if let Some(s) = rows.iter().find(|s| s.config == "SuperGlue" && s.n == r.n && s.threads == r.threads) {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+                r.n,
+                r.threads,
+                r.ms,
+                s.ms,
+                r.ms / s.ms,
+                r.peak_mb,
+                s.peak_mb
+            );
+        }
+    }
+    if !sink_rows.is_empty() {
+        let _ = writeln!(md, "\n| Sinkhorn at 2048 x 2048 (paper config) | threads | scaling form, 100 it. (ms) | log-domain, 100 it. (ms) | speed-up | early stop (ms, iterations) | same matches |\n|---|---|---|---|---|---|---|");
+        for (t, s, l, e, it, same) in &sink_rows {
+            let _ = writeln!(md, "| matching stage | {t} | {s:.1} | {l:.1} | {:.1}x | {e:.1}, {it} | {same} |", l / s);
+        }
+    }
+    if let Err(e) = std::fs::write(&out_path, &md) {
+        eprintln!("cannot write {out_path}: {e}");
+    }
+    println!("{md}");
+}
