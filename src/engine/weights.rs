@@ -213,7 +213,10 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
         let ch = [3 * d, 3 * d, d, d, 1];
         for u in 0..4 {
             bn(&mut v, &format!("bcas.{l}.pred.cn.{u}.bn"), ch[u]);
-            v.push((format!("bcas.{l}.pred.cn.{u}.lin.weight"), vec![ch[u + 1], ch[u]]));
+            v.push((
+                format!("bcas.{l}.pred.cn.{u}.lin.weight"),
+                vec![ch[u + 1], ch[u]],
+            ));
             v.push((format!("bcas.{l}.pred.cn.{u}.lin.bias"), vec![ch[u + 1]]));
         }
         v.push((format!("bcas.{l}.pred.shortcut.weight"), vec![1, 3 * d]));
@@ -230,10 +233,12 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
     v
 }
 
-/// A complete weights file (f32) for `cfg` with PyTorch-style random initialisation, for
-/// benchmarks and tests that need a full-size model but no trained one.
-pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
-    use safetensors::tensor::TensorView;
+/// One tensor to write: name, shape, dtype, little-endian bytes.
+pub type RawTensor = (String, Vec<usize>, Dtype, Vec<u8>);
+
+/// PyTorch-style random initial values for every tensor of `cfg` (f32), for benchmarks and
+/// tests that need a full-size model but no trained one.
+pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<RawTensor> {
     let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407) | 1;
     let mut next = move || {
         state ^= state << 13;
@@ -241,13 +246,13 @@ pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
         state ^= state << 17;
         (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
     };
-    let specs = tensor_specs(cfg);
-    let mut data: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (name, shape) in specs {
+    let mut out = Vec::new();
+    for (name, shape) in tensor_specs(cfg) {
         let numel: usize = shape.iter().product();
-        let vals: Vec<f32> = if name.ends_with("running_var") || (name.contains(".bn") && name.ends_with(".weight")) {
+        let is_bn = name.contains(".bns.") || name.contains(".bn.");
+        let vals: Vec<f32> = if is_bn && (name.ends_with("running_var") || name.ends_with(".weight")) {
             vec![1.0; numel]
-        } else if name.ends_with("running_mean") || name.contains(".bns.") || name.contains(".bn.") {
+        } else if is_bn {
             vec![0.0; numel]
         } else if name == "bin_score" {
             vec![1.0]
@@ -256,32 +261,49 @@ pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
             let bound = 1.0 / (fan_in as f32).sqrt();
             (0..numel).map(|_| next() * bound).collect()
         };
-        data.push((name, shape, vals.iter().flat_map(|v| v.to_le_bytes()).collect()));
+        out.push((name, shape, Dtype::F32, vals.iter().flat_map(|v| v.to_le_bytes()).collect()));
     }
-    data.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// Serialise tensors as a weights file for `cfg`, with the metadata and checksum of this format.
+pub fn write_weights(cfg: &ModelConfig, tensors: &[RawTensor], name: &str, version: &str) -> Vec<u8> {
+    use safetensors::tensor::TensorView;
+    let mut sorted: Vec<&RawTensor> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(&b.0));
     let mut h = Sha256::new();
-    for (name, shape, bytes) in &data {
-        hash_tensor(&mut h, name, "float32", shape, bytes);
+    for (n, shape, dtype, bytes) in &sorted {
+        hash_tensor(&mut h, n, dtype_name(*dtype).unwrap_or("other"), shape, bytes);
     }
-    let mut meta = HashMap::new();
-    meta.insert("format".to_string(), "makegnn".to_string());
-    meta.insert("format_version".to_string(), "1".to_string());
-    meta.insert("model_name".to_string(), "random".to_string());
-    meta.insert("model_version".to_string(), format!("seed-{seed}"));
-    meta.insert("descriptor_dim".to_string(), cfg.descriptor_dim.to_string());
-    meta.insert("heads".to_string(), cfg.heads.to_string());
-    meta.insert("ica_layers".to_string(), cfg.ica_layers.to_string());
-    meta.insert("bcas_layers".to_string(), cfg.bcas_layers.to_string());
     let enc: Vec<String> = cfg.encoder_channels.iter().map(|c| c.to_string()).collect();
-    meta.insert("encoder_channels".to_string(), enc.join(","));
-    meta.insert("encoder_scores".to_string(), cfg.encoder_scores.to_string());
-    meta.insert("tensors_sha256".to_string(), hex(&h.finalize()));
-    let views: Vec<(String, TensorView<'_>)> = data
+    let meta: HashMap<String, String> = [
+        ("format", "makegnn".to_string()),
+        ("format_version", "1".to_string()),
+        ("model_name", name.to_string()),
+        ("model_version", version.to_string()),
+        ("descriptor_dim", cfg.descriptor_dim.to_string()),
+        ("heads", cfg.heads.to_string()),
+        ("ica_layers", cfg.ica_layers.to_string()),
+        ("bcas_layers", cfg.bcas_layers.to_string()),
+        ("encoder_channels", enc.join(",")),
+        ("encoder_scores", cfg.encoder_scores.to_string()),
+        ("tensors_sha256", hex(&h.finalize())),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let views: Vec<(String, TensorView<'_>)> = sorted
         .iter()
-        .filter_map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).ok().map(|v| (n.clone(), v)))
+        .filter_map(|(n, s, d, b)| TensorView::new(*d, s.clone(), b).ok().map(|v| (n.clone(), v)))
         .collect();
-    // Serialising in-memory views of consistent shapes cannot fail.
+    // Views whose byte length does not fit their shape were dropped above; serialising the rest
+    // of an in-memory set cannot fail.
     safetensors::serialize(views, Some(meta)).unwrap_or_default()
+}
+
+/// A complete random weights file for `cfg` (see [`random_tensors`]).
+pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
+    write_weights(cfg, &random_tensors(cfg, seed), "random", &format!("seed-{seed}"))
 }
 
 #[cfg(test)]
@@ -300,16 +322,68 @@ mod tests {
 
     #[test]
     fn corrupt_files_are_refused_with_a_reason() {
-        let cfg = ModelConfig { ica_layers: 1, bcas_layers: 1, ..ModelConfig::paper() };
+        let cfg = ModelConfig {
+            ica_layers: 1,
+            bcas_layers: 1,
+            ..ModelConfig::paper()
+        };
         let bytes = random_weights(&cfg, 1);
         // truncated
-        assert!(matches!(Model::from_bytes(&bytes[..bytes.len() / 2]), Err(WeightsError::Format(_))));
+        assert!(matches!(
+            Model::from_bytes(&bytes[..bytes.len() / 2]),
+            Err(WeightsError::Format(_))
+        ));
         // a flipped bit in the tensor data
         let mut flipped = bytes.clone();
         let at = flipped.len() - 100;
         flipped[at] ^= 0x10;
-        assert!(matches!(Model::from_bytes(&flipped), Err(WeightsError::Checksum { .. })));
+        assert!(matches!(
+            Model::from_bytes(&flipped),
+            Err(WeightsError::Checksum { .. })
+        ));
         // garbage
         assert!(Model::from_bytes(b"not a weights file").is_err());
+    }
+
+    fn with(cfg: &ModelConfig, f: impl FnOnce(&mut Vec<RawTensor>)) -> Result<Model, WeightsError> {
+        let mut t = random_tensors(cfg, 3);
+        f(&mut t);
+        Model::from_bytes(&write_weights(cfg, &t, "t", "0"))
+    }
+
+    #[test]
+    fn missing_misshapen_wrong_dtype_and_extra_tensors_are_named() {
+        let cfg = ModelConfig { ica_layers: 1, bcas_layers: 1, ..ModelConfig::paper() };
+        let err = with(&cfg, |t| t.retain(|x| x.0 != "mkaca.0.refine.attn.v.weight")).unwrap_err();
+        assert!(matches!(&err, WeightsError::Missing(n) if n == "mkaca.0.refine.attn.v.weight"), "{err}");
+        let err = with(&cfg, |t| {
+            let x = t.iter_mut().find(|x| x.0 == "final_proj.bias").unwrap();
+            x.1 = vec![64];
+            x.3.truncate(64 * 4);
+        })
+        .unwrap_err();
+        assert!(matches!(&err, WeightsError::Shape { name, .. } if name == "final_proj.bias"), "{err}");
+        let err = with(&cfg, |t| {
+            let x = t.iter_mut().find(|x| x.0 == "bin_score").unwrap();
+            x.2 = Dtype::I32;
+        })
+        .unwrap_err();
+        assert!(matches!(&err, WeightsError::Dtype { name, .. } if name == "bin_score"), "{err}");
+        // weights of a deeper model than the metadata says: wrong architecture
+        let deeper = ModelConfig { bcas_layers: 2, ..cfg.clone() };
+        let bytes = write_weights(&cfg, &random_tensors(&deeper, 1), "t", "0");
+        assert!(matches!(Model::from_bytes(&bytes), Err(WeightsError::Unexpected(_))));
+        // half-precision storage loads
+        let half: Vec<RawTensor> = random_tensors(&cfg, 5)
+            .into_iter()
+            .map(|(n, s, _, b)| {
+                let h: Vec<u8> = b
+                    .chunks_exact(4)
+                    .flat_map(|c| half::f16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes())
+                    .collect();
+                (n, s, Dtype::F16, h)
+            })
+            .collect();
+        assert!(Model::from_bytes(&write_weights(&cfg, &half, "h", "0")).is_ok());
     }
 }
