@@ -65,7 +65,11 @@ fn parse_metrics_addr(s: &str) -> Result<MetricsAddr, String> {
 #[derive(Args, Debug)]
 struct ServeArgs {
     /// Weights file (safetensors).
-    #[arg(long, env = "MAKEGNN_WEIGHTS", default_value = "weights/makegnn_rootsift.safetensors")]
+    #[arg(
+        long,
+        env = "MAKEGNN_WEIGHTS",
+        default_value = "weights/makegnn_rootsift.safetensors"
+    )]
     weights: PathBuf,
     /// gRPC listen address.
     #[arg(long, env = "MAKEGNN_ADDR", default_value = "127.0.0.1:50051")]
@@ -237,7 +241,10 @@ fn serve(a: ServeArgs) -> ExitCode {
             }
         }
         let sig = wait_for_signal().await;
-        tracing::info!(signal = sig, "shutting down gracefully (a second signal exits now)");
+        tracing::info!(
+            signal = sig,
+            "shutting down gracefully (a second signal exits now)"
+        );
         tokio::spawn(async {
             wait_for_signal().await;
             tracing::warn!("second signal: exiting without finishing the drain");

@@ -105,7 +105,12 @@ async fn batch_composition_does_not_change_results() {
     }
     for (k, task) in reqs.iter().zip(tasks) {
         let r = task.await.unwrap().expect("match ok");
-        assert_eq!(r.timing.as_ref().unwrap().batch_size as usize, n, "{}", k.name);
+        assert_eq!(
+            r.timing.as_ref().unwrap().batch_size as usize,
+            n,
+            "{}",
+            k.name
+        );
         assert_same(&k.name, &r, &k.expected);
         let s = &solo[&k.name];
         assert_eq!((&r.matches0, &r.matches1), (&s.matches0, &s.matches1));
@@ -299,7 +304,10 @@ async fn metrics_endpoint_shows_counters_moving() {
     let after = t.scrape().await;
     let get = |s: &str| metric(&after, s).unwrap_or_else(|| panic!("no {s} in\n{after}"));
     assert_eq!(get("makegnn_requests_total{code=\"OK\"}"), 3.0);
-    assert_eq!(get("makegnn_requests_total{code=\"INVALID_ARGUMENT\"}"), 1.0);
+    assert_eq!(
+        get("makegnn_requests_total{code=\"INVALID_ARGUMENT\"}"),
+        1.0
+    );
     assert_eq!(
         get("makegnn_rejections_total{reason=\"invalid_argument\"}"),
         1.0
@@ -357,7 +365,10 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
         ),
         (
             "image1.descriptors.f32_le",
-            req(Some(good(4)), Some(image_f32(&kp(4), &desc(3), None, 100.0, 100.0))),
+            req(
+                Some(good(4)),
+                Some(image_f32(&kp(4), &desc(3), None, 100.0, 100.0)),
+            ),
         ),
         (
             "image0.descriptors.f16_le",
@@ -381,15 +392,24 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
         ),
         (
             "image0.descriptors",
-            req(Some(image_f32(&kp(4), &nan, None, 100.0, 100.0)), Some(good(4))),
+            req(
+                Some(image_f32(&kp(4), &nan, None, 100.0, 100.0)),
+                Some(good(4)),
+            ),
         ),
         (
             "image1.keypoints",
-            req(Some(good(4)), Some(image_f32(&kp(4), &desc(4), None, 5.0, 5.0))),
+            req(
+                Some(good(4)),
+                Some(image_f32(&kp(4), &desc(4), None, 5.0, 5.0)),
+            ),
         ),
         (
             "image0.image_size",
-            req(Some(image_f32(&kp(4), &desc(4), None, 0.0, 100.0)), Some(good(4))),
+            req(
+                Some(image_f32(&kp(4), &desc(4), None, 0.0, 100.0)),
+                Some(good(4)),
+            ),
         ),
         ("image0.keypoints", req(Some(good(65)), Some(good(4)))),
         (
@@ -476,7 +496,13 @@ async fn match_stream_round_trip() {
     let mut work: Vec<Case> = Vec::new();
     for round in 0..3 {
         for n in case_names(&cases) {
-            work.push(case(&t.model, &cases, &n, &format!("{n}-{round}"), round == 1));
+            work.push(case(
+                &t.model,
+                &cases,
+                &n,
+                &format!("{n}-{round}"),
+                round == 1,
+            ));
         }
     }
     let mut reqs: Vec<proto::MatchRequest> = work.iter().map(|k| k.request.clone()).collect();
@@ -521,8 +547,8 @@ async fn reflection_v1_and_v1alpha_list_the_services() {
     {
         use tonic_reflection::pb::v1::{
             server_reflection_client::ServerReflectionClient,
-            server_reflection_request::MessageRequest,
-            server_reflection_response::MessageResponse, ServerReflectionRequest,
+            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+            ServerReflectionRequest,
         };
         let mut r = ServerReflectionClient::new(t.channel().await);
         let req = ServerReflectionRequest {
@@ -539,14 +565,20 @@ async fn reflection_v1_and_v1alpha_list_the_services() {
             panic!("no list")
         };
         let names: Vec<String> = l.service.into_iter().map(|s| s.name).collect();
-        assert!(names.contains(&"makegnn.v1.Matcher".to_string()), "{names:?}");
-        assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+        assert!(
+            names.contains(&"makegnn.v1.Matcher".to_string()),
+            "{names:?}"
+        );
+        assert!(
+            names.contains(&"grpc.health.v1.Health".to_string()),
+            "{names:?}"
+        );
     }
     {
         use tonic_reflection::pb::v1alpha::{
             server_reflection_client::ServerReflectionClient,
-            server_reflection_request::MessageRequest,
-            server_reflection_response::MessageResponse, ServerReflectionRequest,
+            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+            ServerReflectionRequest,
         };
         let mut r = ServerReflectionClient::new(t.channel().await);
         let req = ServerReflectionRequest {

@@ -158,7 +158,10 @@ mod tests {
                 for t in [None, Some(0), Some(1), Some(2), Some(5), Some(64)] {
                     let r = resolve_threads(cores, w, t);
                     assert!(r.workers >= 1 && r.threads_per_worker >= 1);
-                    assert!(r.workers * r.threads_per_worker <= cores, "{cores} {w:?} {t:?}");
+                    assert!(
+                        r.workers * r.threads_per_worker <= cores,
+                        "{cores} {w:?} {t:?}"
+                    );
                 }
             }
         }

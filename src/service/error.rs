@@ -121,7 +121,10 @@ mod tests {
     #[test]
     fn status_codes() {
         let cases = [
-            (ServiceError::invalid("image0.keypoints", "x"), Code::InvalidArgument),
+            (
+                ServiceError::invalid("image0.keypoints", "x"),
+                Code::InvalidArgument,
+            ),
             (
                 ServiceError::Overloaded {
                     reason: RejectReason::QueueRequests,

@@ -114,7 +114,9 @@ pub struct Metrics {
 
 impl std::fmt::Debug for Metrics {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Metrics").field("stats", &self.snapshot()).finish()
+        f.debug_struct("Metrics")
+            .field("stats", &self.snapshot())
+            .finish()
     }
 }
 
@@ -159,7 +161,11 @@ impl Metrics {
         );
         describe(BATCH_SIZE, None, "pairs per dispatched batch");
         describe(KEYPOINTS, None, "keypoints per request (both images)");
-        recorder.describe_gauge(QUEUE_DEPTH.into(), None, "requests waiting in the queue".into());
+        recorder.describe_gauge(
+            QUEUE_DEPTH.into(),
+            None,
+            "requests waiting in the queue".into(),
+        );
         recorder.describe_gauge(
             IN_FLIGHT.into(),
             None,
@@ -170,7 +176,11 @@ impl Metrics {
             None,
             "requests refused before the engine, by reason".into(),
         );
-        recorder.describe_counter(REQUESTS.into(), None, "answered requests by gRPC code".into());
+        recorder.describe_counter(
+            REQUESTS.into(),
+            None,
+            "answered requests by gRPC code".into(),
+        );
         recorder.describe_counter(
             SKIPPED.into(),
             None,
@@ -191,7 +201,8 @@ impl Metrics {
         let rejections = RejectReason::ALL
             .iter()
             .map(|&r| {
-                let c = recorder.register_counter(&labeled(REJECTIONS, "reason", r.as_str()), &META);
+                let c =
+                    recorder.register_counter(&labeled(REJECTIONS, "reason", r.as_str()), &META);
                 c.absolute(0);
                 (r, c)
             })
@@ -199,7 +210,8 @@ impl Metrics {
         let requests = CODES
             .iter()
             .map(|&code| {
-                let c = recorder.register_counter(&labeled(REQUESTS, "code", code_name(code)), &META);
+                let c =
+                    recorder.register_counter(&labeled(REQUESTS, "code", code_name(code)), &META);
                 c.absolute(0);
                 (code, c)
             })
@@ -381,7 +393,11 @@ pub async fn serve_http(
             let (status, ctype, body) = if method == "GET" && path == "/metrics" {
                 ("200 OK", "text/plain; version=0.0.4", metrics.render())
             } else {
-                ("404 Not Found", "text/plain", "only /metrics is served here\n".into())
+                (
+                    "404 Not Found",
+                    "text/plain",
+                    "only /metrics is served here\n".into(),
+                )
             };
             let resp = format!(
                 "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",

@@ -23,7 +23,8 @@ pub mod proto {
     tonic::include_proto!("makegnn.v1");
 
     /// Encoded file descriptor set of `makegnn.v1` (for reflection).
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("makegnn_v1_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("makegnn_v1_descriptor");
 }
 
 pub use config::{Limits, ServeConfig};

@@ -180,13 +180,15 @@ impl Queue {
                 st.cost -= job.req.cost();
                 self.metrics.on_dequeued(1);
                 self.metrics.on_skipped_deadline();
-                job.span.in_scope(|| tracing::debug!("deadline passed in the queue"));
+                job.span
+                    .in_scope(|| tracing::debug!("deadline passed in the queue"));
                 job.answer_deadline("in the queue");
             } else if job.cancelled() {
                 st.cost -= job.req.cost();
                 self.metrics.on_dequeued(1);
                 self.metrics.on_skipped_cancelled();
-                job.span.in_scope(|| tracing::debug!("client went away; skipped"));
+                job.span
+                    .in_scope(|| tracing::debug!("client went away; skipped"));
             } else {
                 st.jobs.push_back(job);
             }
@@ -213,10 +215,8 @@ impl Queue {
                 .enqueued
                 .checked_add(p.max_delay)
                 .unwrap_or(now + Duration::from_secs(86_400));
-            let ready = st.flush
-                || st.jobs.len() >= p.max_pairs
-                || st.cost >= p.max_cost
-                || now >= fill_by;
+            let ready =
+                st.flush || st.jobs.len() >= p.max_pairs || st.cost >= p.max_cost || now >= fill_by;
             if ready {
                 let idle = st.idle.max(1);
                 let share = st.jobs.len().div_ceil(idle).clamp(1, p.max_pairs);

@@ -363,8 +363,7 @@ impl RunningServer {
         }
         // tonic waits for every connection to close; bound that by the drain timeout.
         let left = until.saturating_duration_since(Instant::now());
-        match tokio::time::timeout(left.max(Duration::from_millis(10)), &mut self.grpc_task).await
-        {
+        match tokio::time::timeout(left.max(Duration::from_millis(10)), &mut self.grpc_task).await {
             Ok(Ok(Ok(()))) => {}
             Ok(Ok(Err(e))) => {
                 tracing::warn!(error = %e, "gRPC server ended with an error");

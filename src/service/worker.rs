@@ -31,7 +31,9 @@ impl std::fmt::Debug for WorkerPool {
 /// A deterministic synthetic pair (`n` keypoints per image in a 640 x 480 image, unit-norm
 /// descriptors) for the warm-up forward.
 pub fn synthetic_image(dim: usize, n: usize, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     let mut next = move || {
         s = s
             .wrapping_mul(6364136223846793005)
@@ -123,10 +125,13 @@ fn run_batch(
                     .map(|s| s.to_string())
                     .or_else(|| panic.downcast_ref::<String>().cloned())
                     .unwrap_or_else(|| "unknown panic".into());
-                job.span
-                    .in_scope(|| tracing::error!(panic = %msg, "engine panicked; worker recovered"));
+                job.span.in_scope(
+                    || tracing::error!(panic = %msg, "engine panicked; worker recovered"),
+                );
                 *ws = Workspace::default();
-                Err(ServiceError::Internal("the engine failed on this request".into()))
+                Err(ServiceError::Internal(
+                    "the engine failed on this request".into(),
+                ))
             }
         };
         job.span.in_scope(|| {

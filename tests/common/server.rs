@@ -56,7 +56,9 @@ pub struct TestServer {
 impl TestServer {
     pub async fn start(cfg: ServeConfig) -> TestServer {
         let model = Arc::new(load_model(MODEL));
-        let server = service::start(cfg, Arc::clone(&model)).await.expect("server starts");
+        let server = service::start(cfg, Arc::clone(&model))
+            .await
+            .expect("server starts");
         server.wait_ready().await.expect("server warms up");
         TestServer { server, model }
     }
@@ -104,15 +106,23 @@ pub async fn http_get(addr: SocketAddr, path: &str) -> String {
 
 /// The value of one metric line (`name{labels}` exactly as rendered), or None.
 pub fn metric(text: &str, series: &str) -> Option<f64> {
-    text.lines()
-        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.trim().parse().ok())
+    text.lines().find_map(|l| {
+        l.strip_prefix(series)?
+            .strip_prefix(' ')?
+            .trim()
+            .parse()
+            .ok()
+    })
 }
 
 /// Poll until `f` holds (fails the test after 20 s; never used as a timing assertion).
 pub async fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
     let t0 = std::time::Instant::now();
     while !f() {
-        assert!(t0.elapsed() < Duration::from_secs(20), "timed out waiting: {what}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "timed out waiting: {what}"
+        );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
 }
@@ -126,9 +136,7 @@ pub struct Case {
 }
 
 fn round_f16(v: &[f32]) -> Vec<f32> {
-    v.iter()
-        .map(|&x| half::f16::from_f32(x).to_f32())
-        .collect()
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
 }
 
 pub fn case(model: &Model, cases: &Cases, name: &str, id: &str, f16: bool) -> Case {

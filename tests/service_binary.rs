@@ -1,0 +1,147 @@
+//! The `makegnn` binary: `serve` answers, drains and exits 0 on SIGTERM; bad weights refuse to
+//! start with a clear message; `info` prints the config.
+
+mod common;
+
+use common::fixture_dir;
+use makegnn::client::{proto, Client};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+
+const BIN: &str = env!("CARGO_BIN_EXE_makegnn");
+
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+#[test]
+fn info_prints_config() {
+    let out = Command::new(BIN)
+        .args(["info"])
+        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(s.contains("descriptor_dim:   32"), "{s}");
+    assert!(s.contains("name:             tiny_makegnn"), "{s}");
+}
+
+#[test]
+fn bad_weights_refuse_to_start() {
+    let dir = std::env::temp_dir().join(format!("makegnn-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let truncated = dir.join("truncated.safetensors");
+    let bytes = std::fs::read(fixture_dir().join("tiny_makegnn.safetensors")).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    for w in [dir.join("missing.safetensors"), truncated] {
+        let out = Command::new(BIN)
+            .args([
+                "serve",
+                "--addr",
+                "127.0.0.1:0",
+                "--metrics-addr",
+                "off",
+                "--weights",
+            ])
+            .arg(&w)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{w:?} started");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("cannot load weights"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test]
+async fn serve_answers_then_drains_on_sigterm() {
+    let port = free_port();
+    let mut child = Command::new(BIN)
+        .args([
+            "serve",
+            "--metrics-addr",
+            "off",
+            "--workers",
+            "1",
+            "--weights",
+        ])
+        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
+        .env("MAKEGNN_ADDR", format!("127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let uri = format!("http://127.0.0.1:{port}");
+    let t0 = Instant::now();
+    loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "server never SERVING"
+        );
+        if let Ok(ch) = tonic::transport::Endpoint::from_shared(uri.clone())
+            .unwrap()
+            .connect()
+            .await
+        {
+            let mut h = HealthClient::new(ch);
+            if let Ok(r) = h
+                .check(HealthCheckRequest {
+                    service: String::new(),
+                })
+                .await
+            {
+                if r.into_inner().status() == ServingStatus::Serving {
+                    break;
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut c = Client::connect(uri).await.unwrap();
+    let info = c.model_info().await.unwrap();
+    assert_eq!(info.descriptor_dim, 32);
+    let r = c
+        .match_pair(proto::MatchRequest {
+            id: "bin".into(),
+            image0: Some(makegnn::client::image_f32(
+                &[1.0, 2.0],
+                &[0.1; 32],
+                None,
+                10.0,
+                10.0,
+            )),
+            image1: Some(makegnn::client::image_f32(
+                &[3.0, 4.0],
+                &[0.1; 32],
+                None,
+                10.0,
+                10.0,
+            )),
+            options: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(r.id, "bin");
+    assert_eq!(r.matches0.len(), 1);
+    let st = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "no exit after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert_eq!(status.code(), Some(0));
+}
