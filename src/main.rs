@@ -174,6 +174,7 @@ fn serve(a: ServeArgs) -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let model = match Model::load(&a.weights) {
         Ok(m) => Arc::new(m),

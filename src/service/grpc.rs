@@ -138,6 +138,7 @@ impl Shared {
         let id = decoded.id.clone();
         let permit = self.admission.try_admit(decoded.cost())?;
         let (tx, rx) = oneshot::channel();
+        let queued_at = Instant::now();
         let job = Job::new(decoded, permit, deadline, tx, tracing::Span::current());
         self.queue.push(job)?;
         let answer = match deadline {
@@ -146,10 +147,10 @@ impl Shared {
                 tokio::select! {
                     r = rx => r,
                     _ = tokio::time::sleep_until(d.into()) => {
-                        // Dropping `rx` makes the worker skip the job; poke so it goes now.
+                        // Dropping `rx` makes the worker skip the job (it is past its deadline).
                         return Err(ServiceError::DeadlineExceeded {
                             stage: "waiting for the result",
-                            waited_ms: 0,
+                            waited_ms: queued_at.elapsed().as_millis() as u64,
                         });
                     }
                 }
