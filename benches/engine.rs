@@ -65,7 +65,9 @@ impl Rng {
 /// A synthetic pair: B sees a shifted, noisy copy of 70% of A's keypoints.
 fn pair(n: usize, dim: usize, seed: u64) -> [(Vec<f32>, Vec<f32>, Vec<f32>); 2] {
     let mut r = Rng(seed * 2654435761 + 17);
-    let kp0: Vec<f32> = (0..n).flat_map(|_| [r.next() * 639.0, r.next() * 479.0]).collect();
+    let kp0: Vec<f32> = (0..n)
+        .flat_map(|_| [r.next() * 639.0, r.next() * 479.0])
+        .collect();
     let d0: Vec<f32> = (0..n * dim).map(|_| r.next()).collect();
     let mut kp1 = kp0.clone();
     let mut d1 = d0.clone();
@@ -114,14 +116,34 @@ fn gemm_gflops(threads: usize, pool: &rayon::ThreadPool) -> (f64, f64) {
             for _ in 0..15 {
                 let t = Instant::now();
                 if mode == 0 {
-                    let par = if threads == 1 { Par::Seq } else { Par::rayon(threads) };
-                    pool.install(|| matmul(cs[0].as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, par));
+                    let par = if threads == 1 {
+                        Par::Seq
+                    } else {
+                        Par::rayon(threads)
+                    };
+                    pool.install(|| {
+                        matmul(
+                            cs[0].as_mut(),
+                            Accum::Replace,
+                            a.as_ref(),
+                            b.as_ref(),
+                            1.0f32,
+                            par,
+                        )
+                    });
                     times.push(flops / t.elapsed().as_secs_f64());
                 } else {
                     pool.install(|| {
                         use rayon::prelude::*;
                         cs.par_iter_mut().for_each(|c| {
-                            matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, Par::Seq)
+                            matmul(
+                                c.as_mut(),
+                                Accum::Replace,
+                                a.as_ref(),
+                                b.as_ref(),
+                                1.0f32,
+                                Par::Seq,
+                            )
                         })
                     });
                     times.push(threads as f64 * flops / t.elapsed().as_secs_f64());
@@ -148,24 +170,46 @@ struct Row {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
-    let list = |s: String| s.split(',').filter_map(|x| x.trim().parse::<usize>().ok()).collect::<Vec<_>>();
-    let sizes = get("--sizes").map(list).unwrap_or_else(|| vec![512, 1024, 2048, 4096, 10000]);
+    let get = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let list = |s: String| {
+        s.split(',')
+            .filter_map(|x| x.trim().parse::<usize>().ok())
+            .collect::<Vec<_>>()
+    };
+    let sizes = get("--sizes")
+        .map(list)
+        .unwrap_or_else(|| vec![512, 1024, 2048, 4096, 10000]);
     let threads = get("--threads").map(list).unwrap_or_else(|| vec![1, 2]);
     let reps: usize = get("--reps").and_then(|s| s.parse().ok()).unwrap_or(5);
     let out_path = get("--out").unwrap_or_else(|| "docs/bench_engine.md".to_string());
 
-    let configs: [(&'static str, ModelConfig); 2] = [("MaKeGNN", ModelConfig::paper()), ("SuperGlue", ModelConfig::superglue())];
-    let models: Vec<Model> =
-        configs.iter().map(|(_, c)| Model::from_bytes(&random_weights(c, 42)).expect("random weights load")).collect();
+    let configs: [(&'static str, ModelConfig); 2] = [
+        ("MaKeGNN", ModelConfig::paper()),
+        ("SuperGlue", ModelConfig::superglue()),
+    ];
+    let models: Vec<Model> = configs
+        .iter()
+        .map(|(_, c)| Model::from_bytes(&random_weights(c, 42)).expect("random weights load"))
+        .collect();
     let opts = MatchOptions::default();
     let mut rows: Vec<Row> = Vec::new();
     let mut gemm = Vec::new();
     let mut sink_rows = Vec::new();
     for &t in &threads {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .expect("pool");
         let g = gemm_gflops(t, &pool);
-        eprintln!("threads {t}: GEMM {:.1} GFLOP/s (N x 128 x 128), {:.1} GFLOP/s (N x 32 x 1024)", g.0, g.1);
+        eprintln!(
+            "threads {t}: GEMM {:.1} GFLOP/s (N x 128 x 128), {:.1} GFLOP/s (N x 32 x 1024)",
+            g.0, g.1
+        );
         gemm.push((t, g));
         for (ci, (cname, cfg)) in configs.iter().enumerate() {
             let model = &models[ci];
@@ -180,7 +224,9 @@ fn main() {
                 };
                 let (a, b) = (img(0), img(1));
                 let mut ws = Workspace::default();
-                let warm = pool.install(|| model.forward(&mut ws, &a, &b, &opts)).expect("forward");
+                let warm = pool
+                    .install(|| model.forward(&mut ws, &a, &b, &opts))
+                    .expect("forward");
                 let r = if n >= 4096 { reps.min(3) } else { reps };
                 let mut times = Vec::new();
                 let mut stages = vec![Vec::new(); 5];
@@ -193,7 +239,9 @@ fn main() {
                     let base = LIVE.load(Ordering::Relaxed);
                     PEAK.store(base, Ordering::Relaxed);
                     let t0 = Instant::now();
-                    let out = pool.install(|| model.forward(wsr, &a, &b, &opts)).expect("forward");
+                    let out = pool
+                        .install(|| model.forward(wsr, &a, &b, &opts))
+                        .expect("forward");
                     let dt = t0.elapsed().as_secs_f64();
                     if rep == 0 {
                         peak = PEAK.load(Ordering::Relaxed) - base;
@@ -202,7 +250,10 @@ fn main() {
                     times.push(dt);
                     iters = out.sinkhorn_iterations;
                     let s = &out.times;
-                    for (k, d) in [s.encoder, s.ica, s.bcas, s.mkaca, s.matching].iter().enumerate() {
+                    for (k, d) in [s.encoder, s.ica, s.bcas, s.mkaca, s.matching]
+                        .iter()
+                        .enumerate()
+                    {
                         stages[k].push(d.as_secs_f64() * 1e3);
                     }
                 }
@@ -241,13 +292,16 @@ fn main() {
                     for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
                         let mut ts = Vec::new();
                         for _ in 0..3 {
-                            let out = pool.install(|| model.forward_unchecked(&mut ws, &a, &b, &o, kind));
+                            let out =
+                                pool.install(|| model.forward_unchecked(&mut ws, &a, &b, &o, kind));
                             ts.push(out.times.matching.as_secs_f64() * 1e3);
                             matches = out.matches0.clone();
                         }
                         tm.push((median(&mut ts), matches.clone()));
                     }
-                    let early = pool.install(|| model.forward(&mut ws, &a, &b, &opts)).expect("forward");
+                    let early = pool
+                        .install(|| model.forward(&mut ws, &a, &b, &opts))
+                        .expect("forward");
                     sink_rows.push((
                         t,
                         tm[0].0,
@@ -261,8 +315,15 @@ fn main() {
         }
     }
     let mut md = String::new();
-    let _ = writeln!(md, "<!-- written by: cargo bench --bench engine -- {} -->", args[1..].join(" "));
-    let _ = writeln!(md, "| threads | GEMM N x 128 x 128 (GFLOP/s) | GEMM N x 32 x 1024 (GFLOP/s) |\n|---|---|---|");
+    let _ = writeln!(
+        md,
+        "<!-- written by: cargo bench --bench engine -- {} -->",
+        args[1..].join(" ")
+    );
+    let _ = writeln!(
+        md,
+        "| threads | GEMM N x 128 x 128 (GFLOP/s) | GEMM N x 32 x 1024 (GFLOP/s) |\n|---|---|---|"
+    );
     for (t, g) in &gemm {
         let _ = writeln!(md, "| {t} | {:.1} | {:.1} |", g.0, g.1);
     }
@@ -271,7 +332,11 @@ fn main() {
         "\n| config | keypoints | threads | median ms | GFLOP | GFLOP/s | of GEMM peak | FLOP-bound ms | ratio to FLOP-bound | peak heap MiB | Sinkhorn iters | encoder / ICA / BCAS / MKACA / matching ms |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for r in &rows {
-        let g = gemm.iter().find(|(t, _)| *t == r.threads).map(|(_, g)| g.0.max(g.1)).unwrap_or(1.0);
+        let g = gemm
+            .iter()
+            .find(|(t, _)| *t == r.threads)
+            .map(|(_, g)| g.0.max(g.1))
+            .unwrap_or(1.0);
         let bound_ms = r.gflop / g * 1e3;
         let _ = writeln!(
             md,
@@ -296,7 +361,10 @@ fn main() {
     }
     let _ = writeln!(md, "\n| keypoints | threads | MaKeGNN ms | SuperGlue ms | MaKeGNN / SuperGlue time | MaKeGNN MiB | SuperGlue MiB |\n|---|---|---|---|---|---|---|");
     for r in rows.iter().filter(|r| r.config == "MaKeGNN") {
-        if let Some(s) = rows.iter().find(|s| s.config == "SuperGlue" && s.n == r.n && s.threads == r.threads) {
+        if let Some(s) = rows
+            .iter()
+            .find(|s| s.config == "SuperGlue" && s.n == r.n && s.threads == r.threads)
+        {
             let _ = writeln!(
                 md,
                 "| {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
@@ -313,7 +381,11 @@ fn main() {
     if !sink_rows.is_empty() {
         let _ = writeln!(md, "\n| Sinkhorn at 2048 x 2048 (paper config) | threads | scaling form, 100 it. (ms) | log-domain, 100 it. (ms) | speed-up | early stop (ms, iterations) | same matches |\n|---|---|---|---|---|---|---|");
         for (t, s, l, e, it, same) in &sink_rows {
-            let _ = writeln!(md, "| matching stage | {t} | {s:.1} | {l:.1} | {:.1}x | {e:.1}, {it} | {same} |", l / s);
+            let _ = writeln!(
+                md,
+                "| matching stage | {t} | {s:.1} | {l:.1} | {:.1}x | {e:.1}, {it} | {same} |",
+                l / s
+            );
         }
     }
     if let Err(e) = std::fs::write(&out_path, &md) {

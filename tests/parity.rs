@@ -1,5 +1,6 @@
 //! The Rust engine against the PyTorch reference (train/model.py) on committed fixtures
 //! (regenerate with `python train/make_fixtures.py`).
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 

@@ -35,6 +35,9 @@ pub(crate) fn grow(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut v[..len]
 }
 
+/// The key/value side of an attention call: features, count, optional value weights.
+pub type Keys<'a> = (&'a [f32], usize, Option<&'a [f32]>);
+
 /// One G module with its folded weights.
 #[derive(Clone, Debug)]
 pub struct Propagation {
@@ -121,7 +124,7 @@ impl Propagation {
         &self,
         x: &[f32],
         nx: usize,
-        y: Option<(&[f32], usize, Option<&[f32]>)>,
+        y: Option<Keys<'_>>,
         out: &mut [f32],
         bufs: &mut AttnBufs,
     ) {

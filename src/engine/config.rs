@@ -35,7 +35,12 @@ impl ModelConfig {
 
     /// The SuperGlue architecture: 9 full layers, (x, y, score) encoder.
     pub fn superglue() -> Self {
-        ModelConfig { ica_layers: 9, bcas_layers: 0, encoder_scores: true, ..Self::paper() }
+        ModelConfig {
+            ica_layers: 9,
+            bcas_layers: 0,
+            encoder_scores: true,
+            ..Self::paper()
+        }
     }
 
     pub fn head_dim(&self) -> usize {
@@ -91,7 +96,10 @@ impl ModelConfig {
             encoder_channels,
             encoder_scores,
         };
-        if cfg.descriptor_dim == 0 || cfg.heads == 0 || cfg.descriptor_dim % cfg.heads != 0 {
+        if cfg.descriptor_dim == 0
+            || cfg.heads == 0
+            || !cfg.descriptor_dim.is_multiple_of(cfg.heads)
+        {
             return Err(WeightsError::BadMetadata {
                 key: "heads",
                 value: format!("{} heads for D = {}", cfg.heads, cfg.descriptor_dim),

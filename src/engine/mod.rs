@@ -8,6 +8,9 @@
 //! the *current* rayon pool, so outputs are bit-identical for any thread count. Callers choose
 //! the pool (`ThreadPool::install`).
 
+// Index loops are the clearest form for the numerical kernels here.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod attention;
 pub mod bcas;
 pub mod config;
@@ -184,7 +187,7 @@ impl Model {
                 ),
             ));
         }
-        if img.keypoints.len() % 2 != 0 {
+        if !img.keypoints.len().is_multiple_of(2) {
             return Err(EngineError::invalid(
                 f("keypoints"),
                 format!(

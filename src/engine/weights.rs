@@ -177,7 +177,7 @@ fn hash_tensor(h: &mut Sha256, name: &str, dtype: &str, shape: &[usize], data: &
 pub fn tensor_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
     let d = cfg.descriptor_dim;
     let mut v: Vec<(String, Vec<usize>)> = Vec::new();
-    let mut lin = |v: &mut Vec<(String, Vec<usize>)>, p: &str, i: usize, o: usize| {
+    let lin = |v: &mut Vec<(String, Vec<usize>)>, p: &str, i: usize, o: usize| {
         v.push((format!("{p}.weight"), vec![o, i]));
         v.push((format!("{p}.bias"), vec![o]));
     };
@@ -186,7 +186,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
             v.push((format!("{p}.{s}"), vec![c]));
         }
     };
-    let mut mlp = |v: &mut Vec<(String, Vec<usize>)>, p: &str, ch: &[usize]| {
+    let mlp = |v: &mut Vec<(String, Vec<usize>)>, p: &str, ch: &[usize]| {
         for i in 0..ch.len() - 1 {
             lin(v, &format!("{p}.lins.{i}"), ch[i], ch[i + 1]);
             if i + 2 < ch.len() {
@@ -198,7 +198,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
     enc.extend_from_slice(&cfg.encoder_channels);
     enc.push(d);
     mlp(&mut v, "kenc", &enc);
-    let mut prop = |v: &mut Vec<(String, Vec<usize>)>, p: &str| {
+    let prop = |v: &mut Vec<(String, Vec<usize>)>, p: &str| {
         for n in ["q", "k", "v", "merge"] {
             v.push((format!("{p}.attn.{n}.weight"), vec![d, d]));
             v.push((format!("{p}.attn.{n}.bias"), vec![d]));
@@ -239,7 +239,10 @@ pub type RawTensor = (String, Vec<usize>, Dtype, Vec<u8>);
 /// PyTorch-style random initial values for every tensor of `cfg` (f32), for benchmarks and
 /// tests that need a full-size model but no trained one.
 pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<RawTensor> {
-    let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407) | 1;
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407)
+        | 1;
     let mut next = move || {
         state ^= state << 13;
         state ^= state >> 7;
@@ -250,30 +253,51 @@ pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<RawTensor> {
     for (name, shape) in tensor_specs(cfg) {
         let numel: usize = shape.iter().product();
         let is_bn = name.contains(".bns.") || name.contains(".bn.");
-        let vals: Vec<f32> = if is_bn && (name.ends_with("running_var") || name.ends_with(".weight")) {
-            vec![1.0; numel]
-        } else if is_bn {
-            vec![0.0; numel]
-        } else if name == "bin_score" {
-            vec![1.0]
-        } else {
-            let fan_in = if shape.len() == 2 { shape[1] } else { numel.max(1) };
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            (0..numel).map(|_| next() * bound).collect()
-        };
-        out.push((name, shape, Dtype::F32, vals.iter().flat_map(|v| v.to_le_bytes()).collect()));
+        let vals: Vec<f32> =
+            if is_bn && (name.ends_with("running_var") || name.ends_with(".weight")) {
+                vec![1.0; numel]
+            } else if is_bn {
+                vec![0.0; numel]
+            } else if name == "bin_score" {
+                vec![1.0]
+            } else {
+                let fan_in = if shape.len() == 2 {
+                    shape[1]
+                } else {
+                    numel.max(1)
+                };
+                let bound = 1.0 / (fan_in as f32).sqrt();
+                (0..numel).map(|_| next() * bound).collect()
+            };
+        out.push((
+            name,
+            shape,
+            Dtype::F32,
+            vals.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ));
     }
     out
 }
 
 /// Serialise tensors as a weights file for `cfg`, with the metadata and checksum of this format.
-pub fn write_weights(cfg: &ModelConfig, tensors: &[RawTensor], name: &str, version: &str) -> Vec<u8> {
+pub fn write_weights(
+    cfg: &ModelConfig,
+    tensors: &[RawTensor],
+    name: &str,
+    version: &str,
+) -> Vec<u8> {
     use safetensors::tensor::TensorView;
     let mut sorted: Vec<&RawTensor> = tensors.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(&b.0));
     let mut h = Sha256::new();
     for (n, shape, dtype, bytes) in &sorted {
-        hash_tensor(&mut h, n, dtype_name(*dtype).unwrap_or("other"), shape, bytes);
+        hash_tensor(
+            &mut h,
+            n,
+            dtype_name(*dtype).unwrap_or("other"),
+            shape,
+            bytes,
+        );
     }
     let enc: Vec<String> = cfg.encoder_channels.iter().map(|c| c.to_string()).collect();
     let meta: HashMap<String, String> = [
@@ -294,7 +318,11 @@ pub fn write_weights(cfg: &ModelConfig, tensors: &[RawTensor], name: &str, versi
     .collect();
     let views: Vec<(String, TensorView<'_>)> = sorted
         .iter()
-        .filter_map(|(n, s, d, b)| TensorView::new(*d, s.clone(), b).ok().map(|v| (n.clone(), v)))
+        .filter_map(|(n, s, d, b)| {
+            TensorView::new(*d, s.clone(), b)
+                .ok()
+                .map(|v| (n.clone(), v))
+        })
         .collect();
     // Views whose byte length does not fit their shape were dropped above; serialising the rest
     // of an in-memory set cannot fail.
@@ -303,7 +331,12 @@ pub fn write_weights(cfg: &ModelConfig, tensors: &[RawTensor], name: &str, versi
 
 /// A complete random weights file for `cfg` (see [`random_tensors`]).
 pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
-    write_weights(cfg, &random_tensors(cfg, seed), "random", &format!("seed-{seed}"))
+    write_weights(
+        cfg,
+        &random_tensors(cfg, seed),
+        "random",
+        &format!("seed-{seed}"),
+    )
 }
 
 #[cfg(test)]
@@ -353,33 +386,58 @@ mod tests {
 
     #[test]
     fn missing_misshapen_wrong_dtype_and_extra_tensors_are_named() {
-        let cfg = ModelConfig { ica_layers: 1, bcas_layers: 1, ..ModelConfig::paper() };
-        let err = with(&cfg, |t| t.retain(|x| x.0 != "mkaca.0.refine.attn.v.weight")).unwrap_err();
-        assert!(matches!(&err, WeightsError::Missing(n) if n == "mkaca.0.refine.attn.v.weight"), "{err}");
+        let cfg = ModelConfig {
+            ica_layers: 1,
+            bcas_layers: 1,
+            ..ModelConfig::paper()
+        };
+        let err = with(&cfg, |t| {
+            t.retain(|x| x.0 != "mkaca.0.refine.attn.v.weight")
+        })
+        .unwrap_err();
+        assert!(
+            matches!(&err, WeightsError::Missing(n) if n == "mkaca.0.refine.attn.v.weight"),
+            "{err}"
+        );
         let err = with(&cfg, |t| {
             let x = t.iter_mut().find(|x| x.0 == "final_proj.bias").unwrap();
             x.1 = vec![64];
             x.3.truncate(64 * 4);
         })
         .unwrap_err();
-        assert!(matches!(&err, WeightsError::Shape { name, .. } if name == "final_proj.bias"), "{err}");
+        assert!(
+            matches!(&err, WeightsError::Shape { name, .. } if name == "final_proj.bias"),
+            "{err}"
+        );
         let err = with(&cfg, |t| {
             let x = t.iter_mut().find(|x| x.0 == "bin_score").unwrap();
             x.2 = Dtype::I32;
         })
         .unwrap_err();
-        assert!(matches!(&err, WeightsError::Dtype { name, .. } if name == "bin_score"), "{err}");
+        assert!(
+            matches!(&err, WeightsError::Dtype { name, .. } if name == "bin_score"),
+            "{err}"
+        );
         // weights of a deeper model than the metadata says: wrong architecture
-        let deeper = ModelConfig { bcas_layers: 2, ..cfg.clone() };
+        let deeper = ModelConfig {
+            bcas_layers: 2,
+            ..cfg.clone()
+        };
         let bytes = write_weights(&cfg, &random_tensors(&deeper, 1), "t", "0");
-        assert!(matches!(Model::from_bytes(&bytes), Err(WeightsError::Unexpected(_))));
+        assert!(matches!(
+            Model::from_bytes(&bytes),
+            Err(WeightsError::Unexpected(_))
+        ));
         // half-precision storage loads
         let half: Vec<RawTensor> = random_tensors(&cfg, 5)
             .into_iter()
             .map(|(n, s, _, b)| {
                 let h: Vec<u8> = b
                     .chunks_exact(4)
-                    .flat_map(|c| half::f16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes())
+                    .flat_map(|c| {
+                        half::f16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                            .to_le_bytes()
+                    })
                     .collect();
                 (n, s, Dtype::F16, h)
             })
