@@ -111,6 +111,10 @@ struct ServeArgs {
     /// Time allowed on SIGTERM/SIGINT to finish queued and in-flight work.
     #[arg(long, env = "MAKEGNN_DRAIN_TIMEOUT", default_value = "30s", value_parser = parse_duration)]
     drain_timeout: Duration,
+    /// Close each client connection after this long (with a 30 s grace for its in-flight
+    /// requests), so that clients re-resolve and rebalance over replicas; 0 keeps connections.
+    #[arg(long, env = "MAKEGNN_MAX_CONNECTION_AGE", default_value = "0s", value_parser = parse_duration)]
+    max_connection_age: Duration,
     /// Keypoints per image of each worker's warm-up forward before reporting SERVING.
     #[arg(long, env = "MAKEGNN_WARMUP_KEYPOINTS", default_value_t = ServeConfig::default().warmup_keypoints)]
     warmup_keypoints: usize,
@@ -204,6 +208,7 @@ fn serve(a: ServeArgs) -> ExitCode {
             ..Limits::default()
         },
         drain_timeout: a.drain_timeout,
+        max_connection_age: (!a.max_connection_age.is_zero()).then_some(a.max_connection_age),
         warmup_keypoints: a.warmup_keypoints,
     };
     // The engine runs on its own worker threads; the runtime only does I/O and decoding.

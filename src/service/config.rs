@@ -60,6 +60,8 @@ pub struct ServeConfig {
     pub limits: Limits,
     /// How long a shutdown may take to finish queued and in-flight work.
     pub drain_timeout: Duration,
+    /// Server-side maximum connection age (`None`: unlimited); clients reconnect and rebalance.
+    pub max_connection_age: Option<Duration>,
     /// Keypoints per image of the warm-up forward each worker runs before the server reports
     /// SERVING (0 skips the forward but still marks readiness after the workers start).
     pub warmup_keypoints: usize,
@@ -75,6 +77,7 @@ impl Default for ServeConfig {
             cores: None,
             limits: Limits::default(),
             drain_timeout: Duration::from_secs(30),
+            max_connection_age: None,
             warmup_keypoints: 256,
         }
     }

@@ -170,7 +170,13 @@ pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer,
         .max_encoding_message_size(limits.max_message_bytes);
 
     let (stop_grpc, stop_grpc_rx) = oneshot::channel::<()>();
-    let router = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(age) = cfg.max_connection_age {
+        builder = builder
+            .max_connection_age(age)
+            .max_connection_age_grace(Duration::from_secs(30));
+    }
+    let router = builder
         .layer(ArrivalLayer)
         .add_service(health_service)
         .add_service(refl_v1)
