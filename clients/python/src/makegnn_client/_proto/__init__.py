@@ -1,0 +1,1 @@
+"""Generated gRPC stubs of makegnn.v1 (scripts/gen_stubs.py). Do not edit."""
