@@ -5,7 +5,7 @@
 //! `BQ x BK` logits: never an N x N matrix, whatever the keypoint count.
 //!
 //! Load-time folding (exact in real arithmetic, within float rounding of the reference):
-//! - 1/sqrt(d) is folded into the query projection;
+//! - log2(e)/sqrt(d) is folded into the query projection (logits in base 2, see `simd::exp2_shift_sum`);
 //! - the merge projection is folded into the first MLP layer (W1b * Wm), and BatchNorm too.
 
 use super::error::WeightsError;
@@ -66,7 +66,8 @@ impl Propagation {
     ) -> Result<Self, WeightsError> {
         let d = dim / heads;
         let mut q = load_linear(t, &format!("{prefix}.attn.q"), dim, dim)?;
-        q.scale(1.0 / (d as f32).sqrt());
+        // Logits in base 2: softmax(l) = 2^(l log2 e) / sum, so log2(e) / sqrt(d) goes in here.
+        q.scale(std::f32::consts::LOG2_E / (d as f32).sqrt());
         let k = load_linear(t, &format!("{prefix}.attn.k"), dim, dim)?;
         let v = load_linear(t, &format!("{prefix}.attn.v"), dim, dim)?;
         let merge = load_linear(t, &format!("{prefix}.attn.merge"), dim, dim)?;
@@ -249,11 +250,11 @@ fn attend(
                             let m = simd::max(row);
                             if first {
                                 mx[r] = m;
-                                sum[r] = simd::exp_shift_sum(row, m);
+                                sum[r] = simd::exp2_shift_sum(row, m);
                             } else {
                                 let m_new = mx[r].max(m);
-                                let alpha = simd::exp_scalar(mx[r] - m_new);
-                                let s = simd::exp_shift_sum(row, m_new);
+                                let alpha = simd::exp2_scalar(mx[r] - m_new);
+                                let s = simd::exp2_shift_sum(row, m_new);
                                 sum[r] = sum[r] * alpha + s;
                                 mx[r] = m_new;
                                 if alpha != 1.0 {

@@ -79,6 +79,49 @@ pub fn exp_shift_sum(x: &mut [f32], shift: f32) -> f32 {
     }
 }
 
+// 2^r on [-1/2, 1/2]: Taylor coefficients of e^(r ln 2), relative error below 2e-7.
+const E2: [f32; 7] = [
+    1.0,
+    std::f32::consts::LN_2,
+    0.240_226_5,
+    0.055_504_11,
+    0.009_618_129,
+    0.001_333_356,
+    0.000_154_035_3,
+];
+const EXP2_LO: f32 = -126.0;
+
+/// Scalar base-2 exponential (same polynomial as the vector path).
+#[inline]
+pub fn exp2_scalar(x: f32) -> f32 {
+    if x < EXP2_LO {
+        return 0.0;
+    }
+    let x = x.min(127.0);
+    let n = x.round();
+    let r = x - n;
+    let p = E2[0] + r * (E2[1] + r * (E2[2] + r * (E2[3] + r * (E2[4] + r * (E2[5] + r * E2[6])))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `x[i] = 2^(x[i] - shift)`, returns the sum of the results. Attention logits are kept in
+/// base 2 (log2(e) folded into the query projection), which saves the range-reduction multiply;
+/// on AVX-512 the scaling by 2^n is one `vscalefps`.
+pub fn exp2_shift_sum(x: &mut [f32], shift: f32) -> f32 {
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::exp2_shift_sum_avx512(x, shift) },
+        _ => {
+            let mut s = 0.0;
+            for v in x.iter_mut() {
+                *v = exp2_scalar(*v - shift);
+                s += *v;
+            }
+            s
+        }
+    }
+}
+
 /// Maximum of a slice (-inf for an empty one). NaN-free input is assumed (validated upstream).
 pub fn max(x: &[f32]) -> f32 {
     match isa() {
@@ -163,6 +206,54 @@ mod x86 {
         let pow = _mm512_slli_epi32::<23>(_mm512_add_epi32(ni, _mm512_set1_epi32(127)));
         let y = _mm512_mul_ps(y, _mm512_castsi512_ps(pow));
         _mm512_mask_mov_ps(y, lo_mask, _mm512_setzero_ps())
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn exp2_512(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_LO - 1.0));
+        let n = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+        let r = _mm512_sub_ps(x, n);
+        let mut p = _mm512_fmadd_ps(_mm512_set1_ps(E2[6]), r, _mm512_set1_ps(E2[5]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[4]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[3]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[2]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[1]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[0]));
+        // p * 2^n; n <= -127 gives a denormal or 0, well below anything that matters here.
+        _mm512_scalef_ps(p, n)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp2_shift_sum_avx512(x: &mut [f32], shift: f32) -> f32 {
+        let n = x.len();
+        let sh = _mm512_set1_ps(shift);
+        let mut acc0 = _mm512_setzero_ps();
+        let mut acc1 = _mm512_setzero_ps();
+        let p = x.as_mut_ptr();
+        let mut i = 0;
+        while i + 32 <= n {
+            let v0 = exp2_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), sh));
+            let v1 = exp2_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i + 16)), sh));
+            _mm512_storeu_ps(p.add(i), v0);
+            _mm512_storeu_ps(p.add(i + 16), v1);
+            acc0 = _mm512_add_ps(acc0, v0);
+            acc1 = _mm512_add_ps(acc1, v1);
+            i += 32;
+        }
+        while i + 16 <= n {
+            let v = exp2_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), sh));
+            _mm512_storeu_ps(p.add(i), v);
+            acc0 = _mm512_add_ps(acc0, v);
+            i += 16;
+        }
+        if i < n {
+            let m: __mmask16 = ((1u32 << (n - i)) - 1) as __mmask16;
+            let v = exp2_512(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, p.add(i)), sh));
+            let v = _mm512_maskz_mov_ps(m, v);
+            _mm512_mask_storeu_ps(p.add(i), m, v);
+            acc1 = _mm512_add_ps(acc1, v);
+        }
+        _mm512_reduce_add_ps(_mm512_add_ps(acc0, acc1))
     }
 
     #[target_feature(enable = "avx512f")]
@@ -356,6 +447,29 @@ mod tests {
         assert!(((got_sum - want_sum) / want_sum).abs() < 1e-5);
         for x in [-10.0f32, -1.0, 0.0, 0.5, 3.0] {
             assert!(((exp_scalar(x) - x.exp()) / x.exp()).abs() < 3e-7);
+        }
+    }
+
+    #[test]
+    fn exp2_matches_libm() {
+        for n in [0usize, 1, 15, 16, 17, 31, 32, 33, 1000] {
+            let mut xs: Vec<f32> = (0..n).map(|i| -130.0 + i as f32 * 0.137).collect();
+            let want: Vec<f64> = xs.iter().map(|x| (*x as f64).exp2()).collect();
+            let s = exp2_shift_sum(&mut xs, 0.0) as f64;
+            for (got, w) in xs.iter().zip(&want) {
+                if *w > 1e-37 {
+                    assert!(((*got as f64 - w) / w).abs() < 4e-7, "{got} vs {w}");
+                } else {
+                    assert!((*got as f64) < 1e-36);
+                }
+            }
+            let total: f64 = want.iter().sum();
+            if n > 0 {
+                assert!(((s - total) / total.max(1e-30)).abs() < 1e-5);
+            }
+        }
+        for x in [-10.5f32, -1.0, 0.0, 0.25, 3.0] {
+            assert!(((exp2_scalar(x) as f64 - (x as f64).exp2()) / (x as f64).exp2()).abs() < 4e-7);
         }
     }
 
