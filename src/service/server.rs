@@ -17,7 +17,6 @@ use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
@@ -183,7 +182,7 @@ pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer,
         .add_service(refl_v1alpha)
         .add_service(matcher);
     let grpc_task = tokio::spawn(router.serve_with_incoming_shutdown(
-        TcpListenerStream::new(listener),
+        tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
         async {
             let _ = stop_grpc_rx.await;
         },
