@@ -35,6 +35,7 @@ pub fn test_config() -> ServeConfig {
         cores: Some(2),
         limits: Limits::default(),
         drain_timeout: Duration::from_secs(20),
+        max_connection_age: None,
         warmup_keypoints: 32,
     }
 }
