@@ -44,7 +44,7 @@ log() { printf '\n== %s\n' "$*" >&2; }
 "$PYTHON" -c 'import torch, numpy, matplotlib' || { echo "PYTHON=$PYTHON lacks torch/numpy/matplotlib" >&2; exit 2; }
 if [ "${SKIP_BUILD:-0}" != 1 ]; then
   log "building release"
-  cargo build --release --bin makegnn -p makegnn-loadtest
+  cargo build --release --workspace --bins
 fi
 if [ "${ENGINE_BENCH:-0}" = 1 ]; then
   log "engine bench (docs/bench_engine.md)"

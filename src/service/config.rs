@@ -32,8 +32,10 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_keypoints_per_image: 8192,
-            max_queued_keypoints: 262_144,
-            max_queued_requests: 256,
+            // About 2 s of work for 1k x 1k pairs on 2 cores (about 7 pairs/s): overload is
+            // refused quickly instead of building a queue of many seconds.
+            max_queued_keypoints: 32_768,
+            max_queued_requests: 64,
             max_batch_pairs: 8,
             max_batch_cost: 16_384,
             max_queue_delay: Duration::ZERO,
