@@ -211,6 +211,8 @@ fn main() {
             g.0, g.1
         );
         gemm.push((t, g));
+        let gi = gemm.len() - 1;
+        let first_row = rows.len();
         for (ci, (cname, cfg)) in configs.iter().enumerate() {
             let model = &models[ci];
             for &n in &sizes {
@@ -313,6 +315,15 @@ fn main() {
                 }
             }
         }
+        // GEMM throughput is measured before and after this thread count's runs; the better
+        // of the two per shape is the baseline, so one noisy moment cannot inflate the ratios.
+        let g2 = gemm_gflops(t, &pool);
+        eprintln!("threads {t}: GEMM again {:.1} / {:.1} GFLOP/s", g2.0, g2.1);
+        let best = (gemm[gi].1 .0.max(g2.0), gemm[gi].1 .1.max(g2.1));
+        gemm[gi].1 = best;
+        for r in &mut rows[first_row..] {
+            r.frac = r.gflops / best.0.max(best.1);
+        }
     }
     let mut md = String::new();
     let _ = writeln!(
@@ -322,7 +333,7 @@ fn main() {
     );
     let _ = writeln!(
         md,
-        "| threads | GEMM N x 128 x 128 (GFLOP/s) | GEMM N x 32 x 1024 (GFLOP/s) |\n|---|---|---|"
+        "Machine GEMM throughput, best of a measurement before and after each thread count's runs.\n\n| threads | GEMM N x 128 x 128 (GFLOP/s) | GEMM N x 32 x 1024 (GFLOP/s) |\n|---|---|---|"
     );
     for (t, g) in &gemm {
         let _ = writeln!(md, "| {t} | {:.1} | {:.1} |", g.0, g.1);
