@@ -53,7 +53,7 @@ def checks(r):
         other = {k: v for k, v in e.items() if k != "RESOURCE_EXHAUSTED"}
         lim = j150["run"].get("server_limits") or {}
         kp = 2 * max(int(k) for k in j150["latency_by_keypoints_ms"]) if j150["latency_by_keypoints_ms"] else 2048
-        cap = min(lim.get("max_queued_requests", 256), lim.get("max_queued_keypoints", 262144) // max(kp, 1))
+        cap = min(lim.get("max_queued_requests", 64), lim.get("max_queued_keypoints", 32768) // max(kp, 1))
         c_lat = [j["latency_ms"]["p99"] for j in closed if j["run"]["concurrency"] <= 2]
         base = max(c_lat) if c_lat else 0.0
         # Worst queue wait a full queue can cause, plus service time, with 50% margin.

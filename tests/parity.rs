@@ -5,7 +5,7 @@
 mod common;
 
 use common::{load_model, Cases};
-use makegnn::engine::{ImageInput, MatchOptions, MatchOutput, Model, SinkhornKind, Workspace};
+use makegnn::engine::{MatchOptions, MatchOutput, Model, SinkhornKind, Workspace};
 
 fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     assert_eq!(got.len(), want.len());
@@ -34,22 +34,8 @@ fn run_case(
     opts: &MatchOptions,
     kind: SinkhornKind,
 ) -> MatchOutput {
-    let (k0, d0, s0, z0) = cases.input(case, 0);
-    let (k1, d1, s1, z1) = cases.input(case, 1);
-    let a = ImageInput {
-        keypoints: &k0,
-        descriptors: &d0,
-        scores: Some(&s0),
-        width: z0.0,
-        height: z0.1,
-    };
-    let b = ImageInput {
-        keypoints: &k1,
-        descriptors: &d1,
-        scores: Some(&s1),
-        width: z1.0,
-        height: z1.1,
-    };
+    let (i0, i1) = (cases.input(case, 0), cases.input(case, 1));
+    let (a, b) = (i0.as_input(), i1.as_input());
     model.validate_image("image0", &a).unwrap();
     model.validate_image("image1", &b).unwrap();
     let mut ws = Workspace::default();

@@ -170,13 +170,6 @@ pub fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
     }
 }
 
-/// Fused Sinkhorn row step: returns `dot(k, b)`; then, once the caller knows the new row scale
-/// `a`, [`axpy`] accumulates `a * k` into the column sums.
-#[inline]
-pub fn row_dot(k: &[f32], b: &[f32]) -> f32 {
-    dot(k, b)
-}
-
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::*;

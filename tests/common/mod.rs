@@ -1,7 +1,7 @@
 //! Shared helpers of the integration tests: reading the parity fixtures.
 #![allow(dead_code)]
 
-use makegnn::engine::{MatchOptions, Model};
+use makegnn::engine::{ImageInput, MatchOptions, Model};
 use safetensors::tensor::{Dtype, SafeTensors};
 use std::path::PathBuf;
 
@@ -89,10 +89,37 @@ impl Cases {
         }
     }
 
-    /// Inputs of a case: (keypoints, descriptors, scores, (w, h)) per image.
-    pub fn input(&self, case: &str, side: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>, (f32, f32)) {
+    /// One image's inputs of a case.
+    pub fn input(&self, case: &str, side: usize) -> CaseImage {
         let g = |k: &str| self.f32s(&format!("{case}.in.{k}{side}"));
         let size = g("size");
-        (g("kpts"), g("desc"), g("scores"), (size[0], size[1]))
+        CaseImage {
+            keypoints: g("kpts"),
+            descriptors: g("desc"),
+            scores: g("scores"),
+            width: size[0],
+            height: size[1],
+        }
+    }
+}
+
+/// One image of a fixture case, owned.
+pub struct CaseImage {
+    pub keypoints: Vec<f32>,
+    pub descriptors: Vec<f32>,
+    pub scores: Vec<f32>,
+    pub width: f32,
+    pub height: f32,
+}
+
+impl CaseImage {
+    pub fn as_input(&self) -> ImageInput<'_> {
+        ImageInput {
+            keypoints: &self.keypoints,
+            descriptors: &self.descriptors,
+            scores: Some(&self.scores),
+            width: self.width,
+            height: self.height,
+        }
     }
 }

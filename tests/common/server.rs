@@ -4,7 +4,7 @@
 
 use super::{load_model, Cases};
 use makegnn::client::{image_f16, image_f32, proto, Client};
-use makegnn::engine::{ImageInput, MatchOptions, MatchOutput, Model, Workspace};
+use makegnn::engine::{MatchOptions, MatchOutput, Model, Workspace};
 use makegnn::service::{self, Limits, RunningServer, ServeConfig};
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -141,38 +141,25 @@ fn round_f16(v: &[f32]) -> Vec<f32> {
 }
 
 pub fn case(model: &Model, cases: &Cases, name: &str, id: &str, f16: bool) -> Case {
-    let (k0, mut d0, s0, z0) = cases.input(name, 0);
-    let (k1, mut d1, s1, z1) = cases.input(name, 1);
+    let mut imgs = [cases.input(name, 0), cases.input(name, 1)];
     if f16 {
-        d0 = round_f16(&d0);
-        d1 = round_f16(&d1);
+        for im in &mut imgs {
+            im.descriptors = round_f16(&im.descriptors);
+        }
     }
     let opts: MatchOptions = MatchOptions {
         return_indices: true,
         ..cases.options(name)
     };
-    let a = ImageInput {
-        keypoints: &k0,
-        descriptors: &d0,
-        scores: Some(&s0),
-        width: z0.0,
-        height: z0.1,
-    };
-    let b = ImageInput {
-        keypoints: &k1,
-        descriptors: &d1,
-        scores: Some(&s1),
-        width: z1.0,
-        height: z1.1,
-    };
+    let (a, b) = (imgs[0].as_input(), imgs[1].as_input());
     let expected = model
         .forward(&mut Workspace::default(), &a, &b, &opts)
         .expect("fixture is valid");
     let img = if f16 { image_f16 } else { image_f32 };
     let request = proto::MatchRequest {
         id: id.into(),
-        image0: Some(img(&k0, &d0, Some(&s0), z0.0, z0.1)),
-        image1: Some(img(&k1, &d1, Some(&s1), z1.0, z1.1)),
+        image0: Some(img(a.keypoints, a.descriptors, a.scores, a.width, a.height)),
+        image1: Some(img(b.keypoints, b.descriptors, b.scores, b.width, b.height)),
         options: Some(proto::MatchOptions {
             threshold: Some(opts.threshold),
             sinkhorn_iterations: Some(opts.sinkhorn_iters as u32),
