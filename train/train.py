@@ -146,6 +146,57 @@ class Pool:
         return len(self.shards) * D.SHARD
 
 
+def batchnorms(model: torch.nn.Module) -> list[torch.nn.BatchNorm1d]:
+    return [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+
+
+def set_train_mode(model: torch.nn.Module, bn_frozen: bool) -> None:
+    """Training mode; with bn_frozen, every BatchNorm normalises with its running statistics
+    (exactly what inference does after folding) and only its affine part keeps learning."""
+    model.train()
+    if bn_frozen:
+        for bn in batchnorms(model):
+            bn.eval()
+
+
+@torch.no_grad()
+def estimate_bn_stats(model, pool: Pool, count: int, k: int, sinkhorn_iters: int) -> None:
+    """Precise BatchNorm: replace the running statistics by their exact average over `count`
+    pool pairs (one forward each in training mode, momentum None = cumulative average)."""
+    bns = batchnorms(model)
+    saved = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None
+    model.train()
+    for i in range(min(count, len(pool))):
+        model(to_batch([pool.get(i)]), k=k, sinkhorn_iters=sinkhorn_iters)
+    for bn, m in zip(bns, saved):
+        bn.momentum = m
+
+
+@torch.no_grad()
+def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int) -> dict:
+    """Eval-mode (inference) precision, recall and matches per pair on fixed validation pairs
+    (training photos, another data seed: never the held-out evaluation sets)."""
+    was_training = model.training
+    modes = [m.training for m in model.modules()]
+    model.eval()
+    c = p = g = pred = 0
+    for pair in pairs:
+        b = to_batch([pair])
+        out = model(b, k=k, sinkhorn_iters=sinkhorn_iters)
+        for pm, gm in [(out["matches0"], b["gt_matches0"]), (out["matches1"], b["gt_matches1"])]:
+            cc, pp, gg = match_counts(pm, gm)
+            c, p, g = c + cc, p + pp, g + gg
+        pred += int((out["matches0"] >= 0).sum())
+    for m, t in zip(model.modules(), modes):
+        m.training = t
+    assert model.training == was_training
+    return {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
+            "val_matches": pred / max(1, len(pairs))}
+
+
 def save_checkpoint(path, model, opt, step, cfg, rng, log, args):
     ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
           "config": dataclasses.asdict(cfg), "rng_numpy": rng.bit_generator.state,
@@ -183,6 +234,13 @@ def main() -> None:
     ap.add_argument("--export", default=None, help="f16 safetensors snapshot written with "
                     "each checkpoint (default OUT/latest.safetensors)")
     ap.add_argument("--name", default="makegnn-rootsift")
+    ap.add_argument("--freeze-bn-at", type=int, default=250,
+                    help="at this step re-estimate BatchNorm statistics exactly over --bn-pairs "
+                         "pairs and freeze them for the rest of training (train = inference); "
+                         "-1: never (batch statistics throughout, as in session-1 runs)")
+    ap.add_argument("--bn-pairs", type=int, default=64)
+    ap.add_argument("--val-every", type=int, default=250, help="eval-mode validation period")
+    ap.add_argument("--val-pairs", type=int, default=32)
     args = ap.parse_args()
     if args.cache is None:
         args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}"
@@ -220,9 +278,20 @@ def main() -> None:
 
     photos = D.train_photos()
     pool = Pool(args, photos)
+    val_cache = f"{args.cache}_val"
+    val_seed = args.seed + 1_000_003  # other pairs of the training photos
+    val_pairs: list[dict] = []
+    for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
+        sh = D.load_shard(val_cache, s, val_seed, args.n, photos)
+        val_pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
+    val_pairs = val_pairs[: args.val_pairs]
+    best_path = os.path.join(args.out, "best.safetensors")
+    best = max([r["val_precision"] * r["val_recall"] for r in log if "val_precision" in r],
+               default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
-    model.train()
+    bn_frozen = 0 <= args.freeze_bn_at <= step
+    set_train_mode(model, bn_frozen)
     from tqdm import tqdm
 
     bar = tqdm(total=args.steps, initial=step, mininterval=30, dynamic_ncols=False, ncols=100,
@@ -234,6 +303,12 @@ def main() -> None:
     train_time = 0.0
     while step < args.steps:
         pool.ensure(step)
+        if step == args.freeze_bn_at and not bn_frozen:
+            estimate_bn_stats(model, pool, args.bn_pairs, k, args.sinkhorn_iters)
+            bn_frozen = True
+            set_train_mode(model, bn_frozen)
+            bar.write(f"step {step}: BatchNorm statistics re-estimated over {args.bn_pairs} pairs "
+                      "and frozen")
         idx = rng.integers(0, len(pool), args.batch)
         batch = to_batch([pool.get(int(i)) for i in idx])
         for g in opt.param_groups:
@@ -269,7 +344,15 @@ def main() -> None:
                    "precision": acc["correct"] / max(1, acc["pred"]),
                    "recall": acc["correct"] / max(1, acc["gt"]),
                    "lr": lr_at(args, step - 1), "s_per_step": dt / acc["n"],
-                   "pairs": len(pool), "skipped": acc["skipped"], "time": time.time()}
+                   "pairs": len(pool), "skipped": acc["skipped"], "bn_frozen": bn_frozen,
+                   "time": time.time()}
+            if step % args.val_every == 0 or step == args.steps:
+                row.update(validate(model, val_pairs, k, args.sinkhorn_iters))
+                score = row["val_precision"] * row["val_recall"]
+                if score > best:
+                    best = score
+                    save_model(model, best_path, f16=True, name=args.name,
+                               version=f"step{step}", extra={"train_steps": str(step)})
             log.append(row)
             with open(log_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
