@@ -4,7 +4,8 @@
 pub use crate::service::proto;
 use proto::matcher_client::MatcherClient;
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::AsciiMetadataValue;
+use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status, Streaming};
 
 /// Largest message the client sends or accepts (the server has its own limit).
@@ -13,6 +14,26 @@ pub const CLIENT_MAX_MESSAGE_BYTES: usize = 64 << 20;
 #[derive(Clone, Debug)]
 pub struct Client {
     inner: MatcherClient<Channel>,
+    authorization: Option<AsciiMetadataValue>,
+}
+
+/// How to reach a server that uses TLS and/or a bearer token.
+#[derive(Clone, Debug, Default)]
+pub struct ConnectOptions {
+    /// TLS settings (CA to trust, client identity for mutual TLS, server name); the URI should
+    /// then be `https://`.
+    pub tls: Option<ClientTlsConfig>,
+    /// Sent as `authorization: Bearer <token>` on every call.
+    pub token: Option<String>,
+}
+
+/// Why [`Client::connect_with`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    #[error(transparent)]
+    Transport(#[from] tonic::transport::Error),
+    #[error("the token is not a valid header value")]
+    Token,
 }
 
 impl Client {
@@ -22,12 +43,43 @@ impl Client {
         Ok(Client::from_channel(channel))
     }
 
+    /// Connect with TLS and/or a bearer token.
+    pub async fn connect_with(
+        uri: impl Into<String>,
+        opts: ConnectOptions,
+    ) -> Result<Client, ConnectError> {
+        let authorization = match &opts.token {
+            Some(t) => Some(
+                AsciiMetadataValue::try_from(format!("Bearer {t}"))
+                    .map_err(|_| ConnectError::Token)?,
+            ),
+            None => None,
+        };
+        let mut ep = Endpoint::from_shared(uri.into())?;
+        if let Some(tls) = opts.tls {
+            ep = ep.tls_config(tls)?;
+        }
+        let mut c = Client::from_channel(ep.connect().await?);
+        c.authorization = authorization;
+        Ok(c)
+    }
+
     pub fn from_channel(channel: Channel) -> Client {
         Client {
             inner: MatcherClient::new(channel)
                 .max_decoding_message_size(CLIENT_MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(CLIENT_MAX_MESSAGE_BYTES),
+            authorization: None,
         }
+    }
+
+    /// A request carrying this client's credentials.
+    fn request<T>(&self, msg: T) -> Request<T> {
+        let mut r = Request::new(msg);
+        if let Some(v) = &self.authorization {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        r
     }
 
     /// The generated stub, for anything this wrapper does not cover.
@@ -40,7 +92,8 @@ impl Client {
         &mut self,
         req: proto::MatchRequest,
     ) -> Result<proto::MatchResponse, Status> {
-        Ok(self.inner.r#match(req).await?.into_inner())
+        let r = self.request(req);
+        Ok(self.inner.r#match(r).await?.into_inner())
     }
 
     /// Match one pair with a deadline (sent as `grpc-timeout`; the server answers
@@ -50,7 +103,7 @@ impl Client {
         req: proto::MatchRequest,
         timeout: Duration,
     ) -> Result<proto::MatchResponse, Status> {
-        let mut r = Request::new(req);
+        let mut r = self.request(req);
         r.set_timeout(timeout);
         Ok(self.inner.r#match(r).await?.into_inner())
     }
@@ -60,15 +113,13 @@ impl Client {
         &mut self,
         requests: impl tokio_stream::Stream<Item = proto::MatchRequest> + Send + 'static,
     ) -> Result<Streaming<proto::MatchStreamResponse>, Status> {
-        Ok(self.inner.match_stream(requests).await?.into_inner())
+        let r = self.request(requests);
+        Ok(self.inner.match_stream(r).await?.into_inner())
     }
 
     pub async fn model_info(&mut self) -> Result<proto::ModelInfo, Status> {
-        Ok(self
-            .inner
-            .get_model_info(proto::GetModelInfoRequest {})
-            .await?
-            .into_inner())
+        let r = self.request(proto::GetModelInfoRequest {});
+        Ok(self.inner.get_model_info(r).await?.into_inner())
     }
 }
 

@@ -2,7 +2,7 @@
 
 use clap::{Args, Parser, Subcommand};
 use makegnn::engine::Model;
-use makegnn::service::{self, Limits, ServeConfig};
+use makegnn::service::{self, Limits, Secret, ServeConfig, TlsFiles};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -118,9 +118,60 @@ struct ServeArgs {
     /// Keypoints per image of each worker's warm-up forward before reporting SERVING.
     #[arg(long, env = "MAKEGNN_WARMUP_KEYPOINTS", default_value_t = ServeConfig::default().warmup_keypoints)]
     warmup_keypoints: usize,
+    /// TLS: the server's certificate chain (PEM). Needs --tls-key.
+    #[arg(long, env = "MAKEGNN_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS: the server's private key (PEM). Needs --tls-cert.
+    #[arg(long, env = "MAKEGNN_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Mutual TLS: accept only clients whose certificate chains to this CA (PEM). Needs TLS.
+    #[arg(long, env = "MAKEGNN_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+    /// Require `authorization: Bearer <token>` on Matcher calls; the token is the file's first
+    /// line. Health and reflection stay open.
+    #[arg(long, env = "MAKEGNN_AUTH_TOKEN_FILE", conflicts_with = "auth_token")]
+    auth_token_file: Option<PathBuf>,
+    /// Like --auth-token-file with the token itself (prefer the file: environments leak).
+    #[arg(long = "auth-token-env", env = "MAKEGNN_AUTH_TOKEN", hide_env_values = true, hide = true)]
+    auth_token: Option<String>,
     /// Log filter (tracing EnvFilter syntax), e.g. "info" or "makegnn=debug".
     #[arg(long, env = "MAKEGNN_LOG", default_value = "info")]
     log: String,
+}
+
+fn read_file(what: &str, path: &PathBuf) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("cannot read {what} {}: {e}", path.display()))
+}
+
+/// The TLS material and the bearer token named by the flags.
+fn security(a: &ServeArgs) -> Result<(Option<TlsFiles>, Option<Secret>), String> {
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some(TlsFiles {
+            cert_pem: read_file("--tls-cert", c)?,
+            key_pem: read_file("--tls-key", k)?,
+            client_ca_pem: match &a.tls_client_ca {
+                Some(ca) => Some(read_file("--tls-client-ca", ca)?),
+                None => None,
+            },
+        }),
+        _ => None,
+    };
+    let token = match (&a.auth_token_file, &a.auth_token) {
+        (Some(f), _) => {
+            let raw = read_file("--auth-token-file", f)?;
+            let text = String::from_utf8(raw)
+                .map_err(|_| format!("{}: the token is not UTF-8", f.display()))?;
+            Some(text.lines().next().unwrap_or("").trim().to_string())
+        }
+        (None, Some(t)) => Some(t.trim().to_string()),
+        (None, None) => None,
+    };
+    if let Some(t) = &token {
+        if t.is_empty() || t.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
+            return Err("the auth token must be non-empty printable ASCII without spaces".into());
+        }
+    }
+    Ok((tls, token.map(Secret)))
 }
 
 fn info(weights: &PathBuf) -> ExitCode {
@@ -190,6 +241,27 @@ fn serve(a: ServeArgs) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    let (tls, auth_token) = match security(&a) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    if !a.addr.ip().is_loopback() && (tls.is_none() || auth_token.is_none()) {
+        tracing::warn!(
+            addr = %a.addr,
+            tls = tls.is_some(),
+            auth = auth_token.is_some(),
+            "listening beyond loopback without both TLS and a bearer token; make sure the network is trusted"
+        );
+    }
+    tracing::info!(
+        tls = tls.is_some(),
+        mutual_tls = tls.as_ref().is_some_and(|t| t.client_ca_pem.is_some()),
+        auth = auth_token.is_some(),
+        "transport security"
+    );
     let cfg = ServeConfig {
         addr: a.addr,
         metrics_addr: a.metrics_addr.0,
@@ -210,6 +282,8 @@ fn serve(a: ServeArgs) -> ExitCode {
         drain_timeout: a.drain_timeout,
         max_connection_age: (!a.max_connection_age.is_zero()).then_some(a.max_connection_age),
         warmup_keypoints: a.warmup_keypoints,
+        tls,
+        auth_token,
     };
     // The engine runs on its own worker threads; the runtime only does I/O and decoding.
     let rt = match tokio::runtime::Builder::new_multi_thread()

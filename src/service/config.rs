@@ -46,6 +46,36 @@ impl Default for Limits {
     }
 }
 
+/// TLS for the gRPC listener: the server's certificate chain and key, and optionally the CA that
+/// client certificates must chain to (mutual TLS: clients without a valid certificate are refused
+/// during the handshake). PEM contents, not paths; `Debug` never prints the key.
+#[derive(Clone)]
+pub struct TlsFiles {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+    pub client_ca_pem: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for TlsFiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlsFiles")
+            .field("cert_pem", &format_args!("{} bytes", self.cert_pem.len()))
+            .field("key_pem", &"<redacted>")
+            .field("mutual", &self.client_ca_pem.is_some())
+            .finish()
+    }
+}
+
+/// A secret string (the bearer token) that `Debug` does not print.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(pub String);
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("<redacted>")
+    }
+}
+
 /// Everything `serve` needs besides the model.
 #[derive(Clone, Debug)]
 pub struct ServeConfig {
@@ -67,6 +97,12 @@ pub struct ServeConfig {
     /// Keypoints per image of the warm-up forward each worker runs before the server reports
     /// SERVING (0 skips the forward but still marks readiness after the workers start).
     pub warmup_keypoints: usize,
+    /// TLS (and mutual TLS) on the gRPC listener; `None`: plaintext h2c.
+    pub tls: Option<TlsFiles>,
+    /// When set, every `makegnn.v1.Matcher` call must carry `authorization: Bearer <token>`
+    /// (else UNAUTHENTICATED). Health and reflection stay open so that probes and tools work
+    /// without the secret; they reveal no data.
+    pub auth_token: Option<Secret>,
 }
 
 impl Default for ServeConfig {
@@ -81,6 +117,8 @@ impl Default for ServeConfig {
             drain_timeout: Duration::from_secs(30),
             max_connection_age: None,
             warmup_keypoints: 256,
+            tls: None,
+            auth_token: None,
         }
     }
 }

@@ -33,6 +33,8 @@ pub const REQUESTS: &str = "makegnn_requests_total";
 pub const SKIPPED: &str = "makegnn_skipped_total";
 pub const PAIRS: &str = "makegnn_pairs_computed_total";
 pub const BUILD_INFO: &str = "makegnn_build_info";
+pub const WORKER_PANICS: &str = "makegnn_worker_panics_total";
+pub const AUTH_FAILURES: &str = "makegnn_auth_failures_total";
 
 /// The gRPC codes counted in `makegnn_requests_total{code}`.
 const CODES: [Code; 9] = [
@@ -80,6 +82,10 @@ pub struct StatsSnapshot {
     pub in_flight: u64,
     /// Batches dispatched to workers.
     pub batches: u64,
+    /// Engine panics caught by a worker (each failed one request with INTERNAL).
+    pub worker_panics: u64,
+    /// Requests refused UNAUTHENTICATED (missing or wrong bearer token).
+    pub auth_failures: u64,
 }
 
 #[derive(Default)]
@@ -92,6 +98,8 @@ struct Mirror {
     queued: AtomicU64,
     in_flight: AtomicU64,
     batches: AtomicU64,
+    worker_panics: AtomicU64,
+    auth_failures: AtomicU64,
 }
 
 pub struct Metrics {
@@ -109,6 +117,8 @@ pub struct Metrics {
     skipped_cancelled: Counter,
     skipped_deadline: Counter,
     pairs: Counter,
+    worker_panics: Counter,
+    auth_failures: Counter,
     mirror: Mirror,
 }
 
@@ -188,6 +198,16 @@ impl Metrics {
         );
         recorder.describe_counter(PAIRS.into(), None, "pairs computed by the engine".into());
         recorder.describe_gauge(BUILD_INFO.into(), None, "build information".into());
+        recorder.describe_counter(
+            WORKER_PANICS.into(),
+            None,
+            "engine panics caught by a worker (the request got INTERNAL)".into(),
+        );
+        recorder.describe_counter(
+            AUTH_FAILURES.into(),
+            None,
+            "requests refused UNAUTHENTICATED (missing or wrong bearer token)".into(),
+        );
 
         let h = |name: &'static str| recorder.register_histogram(&Key::from_name(name), &META);
         let labeled = |name: &'static str, k: &'static str, v: &'static str| {
@@ -224,6 +244,10 @@ impl Metrics {
         skipped_deadline.absolute(0);
         let pairs = recorder.register_counter(&Key::from_name(PAIRS), &META);
         pairs.absolute(0);
+        let worker_panics = recorder.register_counter(&Key::from_name(WORKER_PANICS), &META);
+        worker_panics.absolute(0);
+        let auth_failures = recorder.register_counter(&Key::from_name(AUTH_FAILURES), &META);
+        auth_failures.absolute(0);
         let queue_depth = recorder.register_gauge(&Key::from_name(QUEUE_DEPTH), &META);
         let in_flight = recorder.register_gauge(&Key::from_name(IN_FLIGHT), &META);
         queue_depth.set(0.0);
@@ -241,6 +265,8 @@ impl Metrics {
             skipped_cancelled,
             skipped_deadline,
             pairs,
+            worker_panics,
+            auth_failures,
             recorder,
             handle,
             mirror: Mirror::default(),
@@ -269,6 +295,8 @@ impl Metrics {
             queued: g(&m.queued),
             in_flight: g(&m.in_flight),
             batches: g(&m.batches),
+            worker_panics: g(&m.worker_panics),
+            auth_failures: g(&m.auth_failures),
         }
     }
 
@@ -303,6 +331,16 @@ impl Metrics {
     pub fn on_batch(&self, size: usize) {
         self.mirror.batches.fetch_add(1, Ordering::AcqRel);
         self.batch_size.record(size as f64);
+    }
+
+    pub fn on_worker_panic(&self) {
+        self.mirror.worker_panics.fetch_add(1, Ordering::AcqRel);
+        self.worker_panics.increment(1);
+    }
+
+    pub fn on_auth_failure(&self) {
+        self.mirror.auth_failures.fetch_add(1, Ordering::AcqRel);
+        self.auth_failures.increment(1);
     }
 
     pub fn on_skipped_cancelled(&self) {

@@ -7,6 +7,8 @@
 //! [`grpc`] (response). Errors: [`error::ServiceError`], mapped once to a gRPC status.
 
 pub mod admission;
+pub mod auth;
+pub mod backend;
 pub mod config;
 pub mod deadline;
 pub mod decode;
@@ -27,7 +29,8 @@ pub mod proto {
         tonic::include_file_descriptor_set!("makegnn_v1_descriptor");
 }
 
-pub use config::{Limits, ServeConfig};
+pub use backend::Backend;
+pub use config::{Limits, Secret, ServeConfig, TlsFiles};
 pub use error::ServiceError;
 pub use metrics::StatsSnapshot;
-pub use server::{start, RunningServer, ShutdownReport, StartError, SERVICE_NAME};
+pub use server::{start, start_with_backend, RunningServer, ShutdownReport, StartError, SERVICE_NAME};

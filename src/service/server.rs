@@ -2,6 +2,8 @@
 //! pool, readiness after warm-up, and the graceful drain on shutdown.
 
 use super::admission::Admission;
+use super::auth::BearerAuth;
+use super::backend::Backend;
 use super::config::{check_limits, resolve_threads, ServeConfig};
 use super::deadline::ArrivalLayer;
 use super::grpc::{MatcherService, Shared};
@@ -34,6 +36,8 @@ pub enum StartError {
         #[source]
         source: std::io::Error,
     },
+    #[error("TLS: {0}")]
+    Tls(String),
     #[error("reflection service: {0}")]
     Reflection(String),
     #[error("cannot start worker threads: {0}")]
@@ -91,6 +95,17 @@ async fn set_health(h: &HealthReporter, status: ServingStatus) {
 /// Bind the listeners, start serving (NOT_SERVING), start the workers; the server reports
 /// SERVING once every worker has run its warm-up forward (see [`RunningServer::wait_ready`]).
 pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer, StartError> {
+    let backend: Arc<dyn Backend> = Arc::clone(&model) as Arc<dyn Backend>;
+    start_with_backend(cfg, model, backend).await
+}
+
+/// [`start`] with the workers running `backend` instead of the model's own forward; `model`
+/// still defines the config that requests are validated against and `GetModelInfo` reports.
+pub async fn start_with_backend(
+    cfg: ServeConfig,
+    model: Arc<Model>,
+    backend: Arc<dyn Backend>,
+) -> Result<RunningServer, StartError> {
     check_limits(&cfg.limits).map_err(StartError::Config)?;
     let cores = cfg
         .cores
@@ -167,9 +182,25 @@ pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer,
     let matcher = MatcherServer::new(MatcherService::new(Arc::clone(&shared)))
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
+    let auth = BearerAuth::new(
+        cfg.auth_token.as_ref().map(|s| s.0.as_str()),
+        Arc::clone(&metrics),
+    );
+    let matcher = tonic::service::interceptor::InterceptedService::new(matcher, auth);
 
     let (stop_grpc, stop_grpc_rx) = oneshot::channel::<()>();
     let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &cfg.tls {
+        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+        let mut t =
+            ServerTlsConfig::new().identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem));
+        if let Some(ca) = &tls.client_ca_pem {
+            t = t.client_ca_root(Certificate::from_pem(ca));
+        }
+        builder = builder
+            .tls_config(t)
+            .map_err(|e| StartError::Tls(format!("{e}: {:?}", std::error::Error::source(&e))))?;
+    }
     if let Some(age) = cfg.max_connection_age {
         builder = builder
             .max_connection_age(age)
@@ -215,6 +246,7 @@ pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer,
         threads.workers,
         threads.threads_per_worker,
         Arc::clone(&model),
+        backend,
         Arc::clone(&queue),
         Arc::clone(&metrics),
         cfg.warmup_keypoints,

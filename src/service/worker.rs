@@ -3,9 +3,11 @@
 //! the queue and runs its pairs one after another with `pool.install(|| model.forward(..))`;
 //! every pair is computed independently, so its output does not depend on the batch. Before each
 //! pair it re-checks that the client is still waiting and the deadline has not passed. A panic
-//! inside the engine fails only that request (INTERNAL); the worker gets a fresh workspace and
-//! carries on.
+//! inside the engine fails only that request (INTERNAL): the worker's state (workspace and rayon
+//! pool, which the panic may have left half-written) is replaced by a new one and the worker takes
+//! the next job; everything else queued or in flight is untouched.
 
+use super::backend::Backend;
 use super::error::ServiceError;
 use super::metrics::Metrics;
 use super::queue::{Batch, JobResult, Queue};
@@ -80,10 +82,44 @@ fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize
     let _ = pool.install(|| model.forward(ws, &a, &b, &opts));
 }
 
+fn build_pool(worker: usize, threads: usize) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("makegnn-w{worker}-t{i}"))
+        .build()
+}
+
+/// A worker's replaceable state.
+struct WorkerState {
+    id: usize,
+    threads: usize,
+    ws: Workspace,
+    pool: rayon::ThreadPool,
+}
+
+impl WorkerState {
+    /// After a panic: a fresh workspace and a fresh pool (the old pool is kept only if a new one
+    /// cannot be built, which the log says).
+    fn replace(&mut self) {
+        self.ws = Workspace::default();
+        match build_pool(self.id, self.threads) {
+            Ok(p) => self.pool = p,
+            Err(e) => tracing::error!(worker = self.id, error = %e, "cannot rebuild the thread pool; keeping the old one"),
+        }
+    }
+}
+
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
 fn run_batch(
-    model: &Model,
-    ws: &mut Workspace,
-    pool: &rayon::ThreadPool,
+    backend: &dyn Backend,
+    st: &mut WorkerState,
     metrics: &Metrics,
     batch: Batch,
 ) {
@@ -105,7 +141,8 @@ fn run_batch(
         let [a, b] = &job.req.images;
         let (a, b, opts) = (a.as_input(), b.as_input(), &job.req.options);
         let res = catch_unwind(AssertUnwindSafe(|| {
-            pool.install(|| model.forward(ws, &a, &b, opts))
+            let ws = &mut st.ws;
+            st.pool.install(|| backend.forward(ws, &a, &b, opts))
         }));
         let compute = start.elapsed();
         let answer = match res {
@@ -120,15 +157,12 @@ fn run_batch(
             }
             Ok(Err(e)) => Err(ServiceError::from(e)),
             Err(panic) => {
-                let msg = panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
-                job.span.in_scope(
-                    || tracing::error!(panic = %msg, "engine panicked; worker recovered"),
-                );
-                *ws = Workspace::default();
+                let msg = panic_message(panic.as_ref());
+                metrics.on_worker_panic();
+                job.span.in_scope(|| {
+                    tracing::error!(worker = st.id, panic = %msg, "engine panicked; request failed, worker state replaced")
+                });
+                st.replace();
                 Err(ServiceError::Internal(
                     "the engine failed on this request".into(),
                 ))
@@ -154,6 +188,7 @@ impl WorkerPool {
         workers: usize,
         threads_per_worker: usize,
         model: Arc<Model>,
+        backend: Arc<dyn Backend>,
         queue: Arc<Queue>,
         metrics: Arc<Metrics>,
         warmup_keypoints: usize,
@@ -161,8 +196,9 @@ impl WorkerPool {
     ) -> std::io::Result<WorkerPool> {
         let mut handles = Vec::with_capacity(workers);
         for w in 0..workers {
-            let (model, queue, metrics, ready) = (
+            let (model, backend, queue, metrics, ready) = (
                 Arc::clone(&model),
+                Arc::clone(&backend),
                 Arc::clone(&queue),
                 Arc::clone(&metrics),
                 ready.clone(),
@@ -170,20 +206,21 @@ impl WorkerPool {
             let h = std::thread::Builder::new()
                 .name(format!("makegnn-worker-{w}"))
                 .spawn(move || {
-                    let pool = match rayon::ThreadPoolBuilder::new()
-                        .num_threads(threads_per_worker)
-                        .thread_name(move |i| format!("makegnn-w{w}-t{i}"))
-                        .build()
-                    {
+                    let pool = match build_pool(w, threads_per_worker) {
                         Ok(p) => p,
                         Err(e) => {
                             let _ = ready.send(Err(format!("worker {w}: thread pool: {e}")));
                             return;
                         }
                     };
-                    let mut ws = Workspace::default();
+                    let mut st = WorkerState {
+                        id: w,
+                        threads: threads_per_worker,
+                        ws: Workspace::default(),
+                        pool,
+                    };
                     let warm = catch_unwind(AssertUnwindSafe(|| {
-                        warm_up(&model, &mut ws, &pool, warmup_keypoints)
+                        warm_up(&model, &mut st.ws, &st.pool, warmup_keypoints)
                     }));
                     if warm.is_err() {
                         let _ = ready.send(Err(format!("worker {w}: warm-up forward panicked")));
@@ -192,7 +229,7 @@ impl WorkerPool {
                     let _ = ready.send(Ok(()));
                     drop(ready);
                     while let Some(batch) = queue.next_batch() {
-                        run_batch(&model, &mut ws, &pool, &metrics, batch);
+                        run_batch(backend.as_ref(), &mut st, &metrics, batch);
                     }
                     tracing::debug!(worker = w, "worker stopped");
                 })?;

@@ -37,6 +37,8 @@ pub fn test_config() -> ServeConfig {
         drain_timeout: Duration::from_secs(20),
         max_connection_age: None,
         warmup_keypoints: 32,
+        tls: None,
+        auth_token: None,
     }
 }
 
@@ -58,6 +60,20 @@ impl TestServer {
     pub async fn start(cfg: ServeConfig) -> TestServer {
         let model = Arc::new(load_model(MODEL));
         let server = service::start(cfg, Arc::clone(&model))
+            .await
+            .expect("server starts");
+        server.wait_ready().await.expect("server warms up");
+        TestServer { server, model }
+    }
+
+    /// A server whose workers run `wrap(model)` instead of the model (fault injection).
+    pub async fn start_with_backend(
+        cfg: ServeConfig,
+        wrap: impl FnOnce(Arc<Model>) -> Arc<dyn service::Backend>,
+    ) -> TestServer {
+        let model = Arc::new(load_model(MODEL));
+        let backend = wrap(Arc::clone(&model));
+        let server = service::start_with_backend(cfg, Arc::clone(&model), backend)
             .await
             .expect("server starts");
         server.wait_ready().await.expect("server warms up");
