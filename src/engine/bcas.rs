@@ -288,7 +288,10 @@ pub fn sample(
     bufs.survive.resize(n, true);
     if radius > 0.0 {
         let r2 = radius * radius;
-        let cell = |v: f32| (v as f64 / radius).floor() as i64;
+        // Cell coordinates are clamped far inside i64 so the +-1 neighbourhood below cannot
+        // overflow, whatever the (validated but possibly extreme) coordinates and radius.
+        const CELL_MAX: f64 = (1u64 << 52) as f64;
+        let cell = |v: f32| (v as f64 / radius).floor().clamp(-CELL_MAX, CELL_MAX) as i64;
         bufs.cells.clear();
         bufs.cells
             .extend((0..n).map(|i| (cell(p[2 * i]), cell(p[2 * i + 1]), i as u32)));
