@@ -132,7 +132,12 @@ struct ServeArgs {
     #[arg(long, env = "MAKEGNN_AUTH_TOKEN_FILE", conflicts_with = "auth_token")]
     auth_token_file: Option<PathBuf>,
     /// Like --auth-token-file with the token itself (prefer the file: environments leak).
-    #[arg(long = "auth-token-env", env = "MAKEGNN_AUTH_TOKEN", hide_env_values = true, hide = true)]
+    #[arg(
+        long = "auth-token-env",
+        env = "MAKEGNN_AUTH_TOKEN",
+        hide_env_values = true,
+        hide = true
+    )]
     auth_token: Option<String>,
     /// Log filter (tracing EnvFilter syntax), e.g. "info" or "makegnn=debug".
     #[arg(long, env = "MAKEGNN_LOG", default_value = "info")]

@@ -87,7 +87,10 @@ async fn injected_panic_fails_only_its_request_and_the_worker_carries_on() {
         let mut c = t.client().await;
         tasks.push((which, tokio::spawn(async move { c.match_pair(req).await })));
         if pos < 4 {
-            wait_until("request queued", || t.server.stats().queued == pos as u64 + 1).await;
+            wait_until("request queued", || {
+                t.server.stats().queued == pos as u64 + 1
+            })
+            .await;
         }
     }
     for (which, task) in tasks {
@@ -96,9 +99,16 @@ async fn injected_panic_fails_only_its_request_and_the_worker_carries_on() {
             None => {
                 let e = r.expect_err("poisoned request fails");
                 assert_eq!(e.code(), Code::Internal, "{e:?}");
-                assert!(!e.message().contains("injected"), "panic text leaked: {e:?}");
+                assert!(
+                    !e.message().contains("injected"),
+                    "panic text leaked: {e:?}"
+                );
             }
-            Some(i) => assert_same(&format!("good-{i}"), &r.expect("good ok"), &good[i].expected),
+            Some(i) => assert_same(
+                &format!("good-{i}"),
+                &r.expect("good ok"),
+                &good[i].expected,
+            ),
         }
     }
     assert_eq!(t.server.stats().batches, 1, "all five went in one batch");
@@ -234,7 +244,10 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
     );
     assert_eq!(t.health("").await.unwrap(), ServingStatus::Serving);
     let mut c = t.client().await;
-    let r = c.match_pair(work[0].request.clone()).await.expect("after the storm");
+    let r = c
+        .match_pair(work[0].request.clone())
+        .await
+        .expect("after the storm");
     assert_same("after", &r, &work[0].expected);
     let report = t.server.shutdown().await;
     assert!(report.clean, "{report:?}");

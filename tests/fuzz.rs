@@ -263,7 +263,10 @@ fn mutate_request(r: &mut Rng, req: &mut proto::MatchRequest) {
                 let o = req.options.get_or_insert_with(Default::default);
                 match r.below(6) {
                     0 => o.threshold = Some(r.pick(&NASTY)),
-                    1 => o.sinkhorn_iterations = Some(r.pick(&[0, 1, 2, 100, 10_000, 10_001, u32::MAX])),
+                    1 => {
+                        o.sinkhorn_iterations =
+                            Some(r.pick(&[0, 1, 2, 100, 10_000, 10_001, u32::MAX]))
+                    }
                     2 => o.sampling_ratio = Some(r.pick(&NASTY) as f64),
                     3 => o.k = Some(r.pick(&[0, 1, 3, 1000, u32::MAX])),
                     4 => o.sinkhorn_tolerance = Some(r.pick(&NASTY)),
@@ -462,8 +465,20 @@ fn write_seed_corpus() {
             let (ia, ib) = (a.as_input(), b.as_input());
             let req = proto::MatchRequest {
                 id: format!("{name}-{}", if f16 { "f16" } else { "f32" }),
-                image0: Some(img(ia.keypoints, ia.descriptors, ia.scores, ia.width, ia.height)),
-                image1: Some(img(ib.keypoints, ib.descriptors, ib.scores, ib.width, ib.height)),
+                image0: Some(img(
+                    ia.keypoints,
+                    ia.descriptors,
+                    ia.scores,
+                    ia.width,
+                    ia.height,
+                )),
+                image1: Some(img(
+                    ib.keypoints,
+                    ib.descriptors,
+                    ib.scores,
+                    ib.width,
+                    ib.height,
+                )),
                 options: Some(proto::MatchOptions {
                     threshold: Some(o.threshold),
                     sinkhorn_iterations: Some(o.sinkhorn_iters as u32),

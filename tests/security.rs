@@ -105,7 +105,9 @@ async fn tls_serves_trusting_clients_and_refuses_plaintext() {
         tls: Some(ClientTlsConfig::new().domain_name("localhost")),
         token: None,
     };
-    assert!(try_match(https(&t), untrusting, k.request.clone()).await.is_err());
+    assert!(try_match(https(&t), untrusting, k.request.clone())
+        .await
+        .is_err());
     // ...and one that does gets the exact engine answer; the failed handshakes did no harm.
     let opts = ConnectOptions {
         tls: Some(client_tls(&p, None)),
@@ -124,7 +126,10 @@ async fn mutual_tls_requires_a_client_certificate_from_the_trusted_ca() {
     let t = TestServer::start(tls_config(&p, true)).await;
     let cases = Cases::load(MODEL);
     let k = case(&t.model, &cases, "basic", "mtls", false);
-    for (what, id) in [("no client certificate", None), ("rogue CA", Some(&p.rogue_client))] {
+    for (what, id) in [
+        ("no client certificate", None),
+        ("rogue CA", Some(&p.rogue_client)),
+    ] {
         let opts = ConnectOptions {
             tls: Some(client_tls(&p, id)),
             token: None,
@@ -140,7 +145,11 @@ async fn mutual_tls_requires_a_client_certificate_from_the_trusted_ca() {
         .await
         .expect("mTLS match");
     assert_same("mtls", &r, &k.expected);
-    assert_eq!(t.server.stats().computed, 1, "refused clients computed nothing");
+    assert_eq!(
+        t.server.stats().computed,
+        1,
+        "refused clients computed nothing"
+    );
     t.server.shutdown().await;
 }
 
@@ -160,7 +169,11 @@ async fn bearer_token_gates_the_matcher_but_not_health() {
         let e = c.match_pair(k.request.clone()).await.unwrap_err();
         assert_eq!(e.code(), Code::Unauthenticated, "{what}: {e:?}");
         let e = c.model_info().await.unwrap_err();
-        assert_eq!(e.code(), Code::Unauthenticated, "{what} (model info): {e:?}");
+        assert_eq!(
+            e.code(),
+            Code::Unauthenticated,
+            "{what} (model info): {e:?}"
+        );
     }
     // Health stays open for probes (documented in docs/reliability.md).
     let mut h = HealthClient::new(t.channel().await);
@@ -199,13 +212,17 @@ async fn token_over_mutual_tls() {
         tls: Some(client_tls(&p, Some(&p.client))),
         token: None,
     };
-    let e = try_match(https(&t), without, k.request.clone()).await.unwrap_err();
+    let e = try_match(https(&t), without, k.request.clone())
+        .await
+        .unwrap_err();
     assert!(e.contains("Unauthenticated"), "{e}");
     let with = ConnectOptions {
         tls: Some(client_tls(&p, Some(&p.client))),
         token: Some("t0ken".into()),
     };
-    let r = try_match(https(&t), with, k.request.clone()).await.expect("ok");
+    let r = try_match(https(&t), with, k.request.clone())
+        .await
+        .expect("ok");
     assert_same("both", &r, &k.expected);
     t.server.shutdown().await;
 }

@@ -37,7 +37,13 @@ fn bad_weights_refuse_to_start() {
     let truncated = dir.join("truncated.safetensors");
     let bytes = std::fs::read(fixture_dir().join("tiny_makegnn.safetensors")).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
-    for w in [dir.join("missing.safetensors"), truncated] {
+    // One bit flipped in the last tensor's data: the sha256 in the metadata no longer matches.
+    let flipped = dir.join("flipped.safetensors");
+    let mut f = bytes.clone();
+    let last = f.len() - 1;
+    f[last] ^= 0x10;
+    std::fs::write(&flipped, &f).unwrap();
+    for w in [dir.join("missing.safetensors"), truncated, flipped] {
         let out = Command::new(BIN)
             .args([
                 "serve",
@@ -53,6 +59,56 @@ fn bad_weights_refuse_to_start() {
         assert!(!out.status.success(), "{w:?} started");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("cannot load weights"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_security_flags_refuse_to_start() {
+    let dir = std::env::temp_dir().join(format!("makegnn-badtls-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let junk = dir.join("junk.pem");
+    std::fs::write(&junk, "not a certificate").unwrap();
+    let empty_token = dir.join("token");
+    std::fs::write(&empty_token, "\n").unwrap();
+    let weights = fixture_dir().join("tiny_makegnn.safetensors");
+    let missing = dir.join("missing.pem");
+    let cases: Vec<(Vec<&std::ffi::OsStr>, &str)> = vec![
+        (
+            vec![
+                "--tls-cert".as_ref(),
+                missing.as_os_str(),
+                "--tls-key".as_ref(),
+                junk.as_os_str(),
+            ],
+            "cannot read --tls-cert",
+        ),
+        (
+            vec![
+                "--tls-cert".as_ref(),
+                junk.as_os_str(),
+                "--tls-key".as_ref(),
+                junk.as_os_str(),
+            ],
+            "TLS",
+        ),
+        (vec!["--tls-cert".as_ref(), junk.as_os_str()], "--tls-key"),
+        (
+            vec!["--auth-token-file".as_ref(), empty_token.as_os_str()],
+            "auth token",
+        ),
+    ];
+    for (flags, want) in cases {
+        let out = Command::new(BIN)
+            .args(["serve", "--addr", "127.0.0.1:0", "--metrics-addr", "off"])
+            .arg("--weights")
+            .arg(&weights)
+            .args(&flags)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} started: {err}");
+        assert!(err.contains(want), "{flags:?}: {err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

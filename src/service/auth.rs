@@ -93,9 +93,15 @@ mod tests {
         let auth = BearerAuth::new(Some("s3cret"), Arc::clone(&metrics));
         assert!(auth.check(&headers(Some("Bearer s3cret"))).is_ok());
         assert!(auth.check(&headers(Some("bearer s3cret"))).is_ok());
-        for bad in [None, Some("Bearer s3cre"), Some("Bearer s3cret "), Some("s3cret"),
-            Some("Bearer "), Some("Basic czNjcmV0"), Some("Bearer S3CRET")]
-        {
+        for bad in [
+            None,
+            Some("Bearer s3cre"),
+            Some("Bearer s3cret "),
+            Some("s3cret"),
+            Some("Bearer "),
+            Some("Basic czNjcmV0"),
+            Some("Bearer S3CRET"),
+        ] {
             let e = auth.check(&headers(bad)).unwrap_err();
             assert_eq!(e.code(), tonic::Code::Unauthenticated, "{bad:?}");
         }

@@ -33,4 +33,6 @@ pub use backend::Backend;
 pub use config::{Limits, Secret, ServeConfig, TlsFiles};
 pub use error::ServiceError;
 pub use metrics::StatsSnapshot;
-pub use server::{start, start_with_backend, RunningServer, ShutdownReport, StartError, SERVICE_NAME};
+pub use server::{
+    start, start_with_backend, RunningServer, ShutdownReport, StartError, SERVICE_NAME,
+};

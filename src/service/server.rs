@@ -10,7 +10,7 @@ use super::grpc::{MatcherService, Shared};
 use super::metrics::{serve_http, Metrics, StatsSnapshot};
 use super::proto::{self, matcher_server::MatcherServer};
 use super::queue::{BatchPolicy, Queue};
-use super::worker::WorkerPool;
+use super::worker::{PoolLayout, WorkerPool};
 use crate::engine::Model;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -243,13 +243,15 @@ pub async fn start_with_backend(
     // Workers: each warms up, then reports; readiness flips when all have.
     let (wtx, wrx) = std::sync::mpsc::channel();
     let workers = WorkerPool::spawn(
-        threads.workers,
-        threads.threads_per_worker,
+        PoolLayout {
+            workers: threads.workers,
+            threads_per_worker: threads.threads_per_worker,
+            warmup_keypoints: cfg.warmup_keypoints,
+        },
         Arc::clone(&model),
         backend,
         Arc::clone(&queue),
         Arc::clone(&metrics),
-        cfg.warmup_keypoints,
         wtx,
     )
     .map_err(|e| StartError::Workers(e.to_string()))?;

@@ -82,7 +82,10 @@ fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize
     let _ = pool.install(|| model.forward(ws, &a, &b, &opts));
 }
 
-fn build_pool(worker: usize, threads: usize) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+fn build_pool(
+    worker: usize,
+    threads: usize,
+) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(move |i| format!("makegnn-w{worker}-t{i}"))
@@ -104,7 +107,9 @@ impl WorkerState {
         self.ws = Workspace::default();
         match build_pool(self.id, self.threads) {
             Ok(p) => self.pool = p,
-            Err(e) => tracing::error!(worker = self.id, error = %e, "cannot rebuild the thread pool; keeping the old one"),
+            Err(e) => {
+                tracing::error!(worker = self.id, error = %e, "cannot rebuild the thread pool; keeping the old one")
+            }
         }
     }
 }
@@ -117,12 +122,7 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-fn run_batch(
-    backend: &dyn Backend,
-    st: &mut WorkerState,
-    metrics: &Metrics,
-    batch: Batch,
-) {
+fn run_batch(backend: &dyn Backend, st: &mut WorkerState, metrics: &Metrics, batch: Batch) {
     let size = batch.jobs.len();
     for job in batch.jobs {
         let start = Instant::now();
@@ -181,19 +181,32 @@ fn run_batch(
     }
 }
 
+/// The pool's shape.
+#[derive(Clone, Copy, Debug)]
+pub struct PoolLayout {
+    pub workers: usize,
+    pub threads_per_worker: usize,
+    /// Keypoints per image of each worker's warm-up forward (0: none).
+    pub warmup_keypoints: usize,
+}
+
 impl WorkerPool {
-    /// Start `workers` threads. Each reports on `ready` once its pool is built and its warm-up
-    /// forward has run (or why it could not start).
+    /// Start `layout.workers` threads running `backend` (`model` gives the warm-up its config).
+    /// Each reports on `ready` once its pool is built and its warm-up forward has run (or why it
+    /// could not start).
     pub fn spawn(
-        workers: usize,
-        threads_per_worker: usize,
+        layout: PoolLayout,
         model: Arc<Model>,
         backend: Arc<dyn Backend>,
         queue: Arc<Queue>,
         metrics: Arc<Metrics>,
-        warmup_keypoints: usize,
         ready: mpsc::Sender<Result<(), String>>,
     ) -> std::io::Result<WorkerPool> {
+        let PoolLayout {
+            workers,
+            threads_per_worker,
+            warmup_keypoints,
+        } = layout;
         let mut handles = Vec::with_capacity(workers);
         for w in 0..workers {
             let (model, backend, queue, metrics, ready) = (
