@@ -87,10 +87,11 @@ struct ServeArgs {
     /// Most keypoints per image.
     #[arg(long, env = "MAKEGNN_MAX_KEYPOINTS", default_value_t = Limits::default().max_keypoints_per_image)]
     max_keypoints: usize,
-    /// Admission bound: most keypoints (both images) waiting in the queue.
+    /// Admission bound: most keypoints (both images) admitted and not yet answered (queued or
+    /// being computed).
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_KEYPOINTS", default_value_t = Limits::default().max_queued_keypoints)]
     max_queued_keypoints: usize,
-    /// Admission bound: most requests waiting in the queue.
+    /// Admission bound: most requests admitted and not yet answered (queued or being computed).
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_REQUESTS", default_value_t = Limits::default().max_queued_requests)]
     max_queued_requests: usize,
     /// Most pairs per batch.

@@ -252,3 +252,64 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
     let report = t.server.shutdown().await;
     assert!(report.clean, "{report:?}");
 }
+
+/// The real model behind a gate: each forward waits until the test opens the gate.
+struct Gated {
+    model: Arc<Model>,
+    gate: std::sync::Mutex<std::sync::mpsc::Receiver<()>>,
+    entered: AtomicUsize,
+}
+
+impl Backend for Gated {
+    fn forward(
+        &self,
+        ws: &mut Workspace,
+        a: &ImageInput,
+        b: &ImageInput,
+        opts: &MatchOptions,
+    ) -> Result<MatchOutput, EngineError> {
+        self.entered.fetch_add(1, Ordering::SeqCst);
+        if let Ok(rx) = self.gate.lock() {
+            let _ = rx.recv_timeout(Duration::from_secs(20));
+        }
+        self.model.forward(ws, a, b, opts)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admission_counts_requests_being_computed() {
+    // One request of capacity: while it is being computed (queue empty) the next is refused, so
+    // an admitted request never waits behind more work than the bound.
+    let mut cfg = test_config();
+    cfg.limits.max_queued_requests = 1;
+    cfg.warmup_keypoints = 0;
+    let (open, gate) = std::sync::mpsc::channel();
+    let backend = Arc::new(Gated {
+        model: Arc::new(load_model(MODEL)),
+        gate: std::sync::Mutex::new(gate),
+        entered: AtomicUsize::new(0),
+    });
+    let b2 = Arc::clone(&backend);
+    let t = TestServer::start_with_backend(cfg, move |_| b2 as Arc<dyn Backend>).await;
+    let cases = Cases::load(MODEL);
+    let k = case(&t.model, &cases, "basic", "gated", false);
+    let mut c = t.client().await;
+    let req = k.request.clone();
+    let first = tokio::spawn(async move { c.match_pair(req).await });
+    wait_until("first request in the engine", || {
+        backend.entered.load(Ordering::SeqCst) == 1
+    })
+    .await;
+    assert_eq!(t.server.stats().queued, 0);
+    let mut c = t.client().await;
+    let e = c.match_pair(k.request.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    open.send(()).expect("gate");
+    let r = first.await.expect("task").expect("first answered");
+    assert_same("gated", &r, &k.expected);
+    // Answered: the capacity is back.
+    open.send(()).expect("gate");
+    let r = c.match_pair(k.request.clone()).await.expect("admitted again");
+    assert_same("gated again", &r, &k.expected);
+    t.server.shutdown().await;
+}

@@ -1,8 +1,9 @@
-//! Admission control: a request enters the queue only while the queue holds fewer than
-//! `max_queued_requests` requests and the queued keypoints stay within `max_queued_keypoints`.
-//! Otherwise it is refused at once (RESOURCE_EXHAUSTED): the queue never grows without bound.
-//! Reservations are lock-free and released by dropping the [`Permit`] (when a worker takes the
-//! request out of the queue, or when the request is dropped). Health checks are a separate
+//! Admission control: a request enters the queue only while fewer than `max_queued_requests`
+//! admitted requests are waiting or being computed and their keypoints stay within
+//! `max_queued_keypoints`. Otherwise it is refused at once (RESOURCE_EXHAUSTED): the work in the
+//! system never grows without bound, so the wait of an admitted request is bounded by that work
+//! divided by the throughput. Reservations are lock-free and released by dropping the
+//! [`Permit`], which travels with the job until it is answered or dropped. Health checks are a separate
 //! gRPC service and never pass through here.
 
 use super::error::{RejectReason, ServiceError};

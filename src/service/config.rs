@@ -9,9 +9,10 @@ use std::time::Duration;
 pub struct Limits {
     /// Most keypoints one image may carry.
     pub max_keypoints_per_image: usize,
-    /// Admission bound: most keypoints (both images of every request) waiting in the queue.
+    /// Admission bound: most keypoints (both images of every request) admitted and not yet
+    /// answered (queued or being computed).
     pub max_queued_keypoints: usize,
-    /// Admission bound: most requests waiting in the queue.
+    /// Admission bound: most requests admitted and not yet answered (queued or being computed).
     pub max_queued_requests: usize,
     /// Most pairs in one batch.
     pub max_batch_pairs: usize,

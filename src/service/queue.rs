@@ -5,7 +5,7 @@
 //! at most `max_pairs`, at most `max_cost` keypoints but always at least one pair), so idle
 //! workers are not starved by one large batch. Jobs whose client went away are dropped without
 //! computing; jobs whose deadline passed are answered DEADLINE_EXCEEDED; both release their
-//! admission permit at once.
+//! admission permit at once. A dispatched job keeps its permit until it has been answered.
 
 use super::admission::Permit;
 use super::decode::DecodedRequest;
@@ -37,7 +37,8 @@ pub struct Job {
     pub deadline: Option<Instant>,
     pub reply: Reply,
     pub span: tracing::Span,
-    permit: Option<Permit>,
+    /// Admission capacity held until the job is dropped (answered, skipped or abandoned).
+    _permit: Permit,
 }
 
 impl Job {
@@ -54,7 +55,7 @@ impl Job {
             deadline,
             reply,
             span,
-            permit: Some(permit),
+            _permit: permit,
         }
     }
 
@@ -227,13 +228,14 @@ impl Queue {
                     if jobs.len() >= share || (!jobs.is_empty() && cost + c > p.max_cost) {
                         break;
                     }
-                    let Some(mut job) = st.jobs.pop_front() else {
+                    let Some(job) = st.jobs.pop_front() else {
                         break;
                     };
                     cost += c;
                     st.cost -= c;
-                    // Leaving the queue: give the admission capacity back.
-                    job.permit.take();
+                    // The admission permit stays with the job until it is answered: admission
+                    // bounds the work in the system (queued + in workers' batches), so the wait
+                    // of an admitted request is bounded by that work / throughput.
                     jobs.push(job);
                 }
                 st.idle -= 1;
