@@ -309,7 +309,10 @@ async fn admission_counts_requests_being_computed() {
     assert_same("gated", &r, &k.expected);
     // Answered: the capacity is back.
     open.send(()).expect("gate");
-    let r = c.match_pair(k.request.clone()).await.expect("admitted again");
+    let r = c
+        .match_pair(k.request.clone())
+        .await
+        .expect("admitted again");
     assert_same("gated again", &r, &k.expected);
     t.server.shutdown().await;
 }

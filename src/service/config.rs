@@ -37,7 +37,11 @@ impl Default for Limits {
             // refused quickly instead of building a queue of many seconds.
             max_queued_keypoints: 32_768,
             max_queued_requests: 64,
-            max_batch_pairs: 8,
+            // The engine computes every pair on its own (outputs do not depend on the batch), so
+            // a batch is only a unit of dispatch: a large one makes its last pair wait behind the
+            // others while another worker may take newer requests. Measured at 150% of peak
+            // (1k keypoints, 2 workers): p99 3.06 s with 8, 2.49 s with 2, throughput no lower.
+            max_batch_pairs: 2,
             max_batch_cost: 16_384,
             max_queue_delay: Duration::ZERO,
             stream_window: 32,
