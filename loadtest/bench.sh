@@ -11,7 +11,7 @@
 # matplotlib), WEIGHTS, KEYPOINTS (1024), PAIRS (16 distinct pairs), DURATION (20s per run),
 # WARMUP (3s), OVERLOAD_WARMUP (15s, for runs above the peak so the queue fills first),
 # CONCURRENCY ("1 2 4 8 16"), RATES ("25 50 80 100 110 150", % of peak), TORCH_SECONDS (30),
-# PORT (50051), METRICS_PORT (9464), SERVER_ARGS (extra `makegnn serve` flags), OUT (results
+# PORT (50051), METRICS_PORT (9464), CLIENT_NICE (10: the load generator's nice level), SERVER_ARGS (extra `makegnn serve` flags), OUT (results
 # directory, default loadtest/results/<UTC time>), DOC (docs/benchmarks.md), IMG (docs/img),
 # LT / MAKEGNN (binaries), SKIP_BUILD=1, ENGINE_BENCH=1 (also run
 # `cargo bench --bench engine` first for the keypoint plots; long).
@@ -31,6 +31,7 @@ TORCH_SECONDS=${TORCH_SECONDS:-30}
 PORT=${PORT:-50051}
 METRICS_PORT=${METRICS_PORT:-9464}
 SERVER_ARGS=${SERVER_ARGS:-}
+CLIENT_NICE=${CLIENT_NICE:-10}
 OUT=${OUT:-loadtest/results/$(date -u +%Y%m%dT%H%M%SZ)}
 TARGET=http://127.0.0.1:$PORT
 METRICS=http://127.0.0.1:$METRICS_PORT/metrics
@@ -74,7 +75,10 @@ stop_server() {
 trap stop_server EXIT
 $LT wait --target "$TARGET" --timeout 120s
 
-run() { $LT run --target "$TARGET" --metrics-url "$METRICS" "${COMMON[@]}" "$@"; }
+# The load generator shares the 2 cores with the server; at a lower CPU priority it takes only
+# what the server leaves, as a client on another machine would (at 150% of peak, a client at the
+# same priority slowed the engine's forwards by ~12%).
+run() { nice -n "$CLIENT_NICE" $LT run --target "$TARGET" --metrics-url "$METRICS" "${COMMON[@]}" "$@"; }
 for c in $CONCURRENCY; do
   log "closed loop, concurrency $c"
   run --mode closed --concurrency "$c" --warmup "$WARMUP" --duration "$DURATION" --json "$OUT/closed_c$c.json"
@@ -101,9 +105,9 @@ log "PyTorch reference ($TORCH_SECONDS s, 2 threads)"
 "$PYTHON" loadtest/torch_reference.py --weights "$WEIGHTS" --pairs "$PAIRS_FILE" --threads 2 \
   --duration "$TORCH_SECONDS" --rust-matches "$OUT/rust_matches.json" --json "$OUT/torch.json"
 
-"$PYTHON" - "$OUT" "$PEAK" "$SERVER_CMD" "$KEYPOINTS" "$PAIRS" <<'PY'
+"$PYTHON" - "$OUT" "$PEAK" "$SERVER_CMD" "$KEYPOINTS" "$PAIRS" "$CLIENT_NICE" <<'PY'
 import datetime, json, os, subprocess, sys
-out, peak, cmd, kp, pairs = sys.argv[1:6]
+out, peak, cmd, kp, pairs, client_nice = sys.argv[1:7]
 cpu = "?"
 try:
     for line in open("/proc/cpuinfo"):
@@ -114,7 +118,8 @@ except OSError:
 commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
 json.dump({"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
            "commit": commit, "cpu": cpu, "cores": os.cpu_count(), "peak": float(peak),
-           "server_cmd": cmd.strip(), "keypoints": int(kp), "pairs": int(pairs), "features": "synthetic"},
+           "server_cmd": cmd.strip(), "keypoints": int(kp), "pairs": int(pairs), "features": "synthetic",
+           "client_nice": int(client_nice)},
           open(os.path.join(out, "meta.json"), "w"), indent=2)
 PY
 

@@ -97,7 +97,8 @@ def section(r, results, peak, img_rel):
     L.append(f"Written by `loadtest/bench.sh` on {m.get('date', '?')} (commit `{m.get('commit', '?')}`), "
              f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores; server `{m.get('server_cmd', '?')}`; "
              f"{m.get('keypoints', '?')} keypoints per image, {m.get('features', 'synthetic')} features "
-             f"(RootSIFT-like, 80% overlap), {m.get('pairs', '?')} distinct pairs. Raw JSON: `{r['dir']}`.")
+             f"(RootSIFT-like, 80% overlap), {m.get('pairs', '?')} distinct pairs; the load generator runs on "
+             f"the same cores at nice {m.get('client_nice', 0)}. Raw JSON: `{r['dir']}`.")
     L.append("")
     L.append("### Checks (issue 5)")
     L.append("")

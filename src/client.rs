@@ -48,20 +48,24 @@ impl Client {
         uri: impl Into<String>,
         opts: ConnectOptions,
     ) -> Result<Client, ConnectError> {
-        let authorization = match &opts.token {
-            Some(t) => Some(
-                AsciiMetadataValue::try_from(format!("Bearer {t}"))
-                    .map_err(|_| ConnectError::Token)?,
-            ),
-            None => None,
-        };
         let mut ep = Endpoint::from_shared(uri.into())?;
         if let Some(tls) = opts.tls {
             ep = ep.tls_config(tls)?;
         }
-        let mut c = Client::from_channel(ep.connect().await?);
-        c.authorization = authorization;
-        Ok(c)
+        let c = Client::from_channel(ep.connect().await?);
+        match &opts.token {
+            Some(t) => c.with_token(t),
+            None => Ok(c),
+        }
+    }
+
+    /// The same client, sending `authorization: Bearer <token>` on every call.
+    pub fn with_token(mut self, token: &str) -> Result<Client, ConnectError> {
+        self.authorization = Some(
+            AsciiMetadataValue::try_from(format!("Bearer {token}"))
+                .map_err(|_| ConnectError::Token)?,
+        );
+        Ok(self)
     }
 
     pub fn from_channel(channel: Channel) -> Client {

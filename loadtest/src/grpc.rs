@@ -26,18 +26,46 @@ pub fn is_loopback(uri: &str) -> bool {
             .unwrap_or(false)
 }
 
+/// How to reach a server with TLS and/or a bearer token (all optional).
+#[derive(Clone, Debug, Default)]
+pub struct Security {
+    /// CA certificate (PEM) to trust; turns TLS on.
+    pub ca_pem: Option<Vec<u8>>,
+    /// Client certificate chain and key (PEM) for mutual TLS.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// Server name to verify (default: the URI's host).
+    pub domain: Option<String>,
+    pub token: Option<String>,
+}
+
 /// Open `n` connections (separate HTTP/2 channels) to `uri`.
-pub async fn connect(uri: &str, n: usize) -> Result<Vec<Client>, String> {
+pub async fn connect(uri: &str, n: usize, sec: &Security) -> Result<Vec<Client>, String> {
     let mut out = Vec::new();
     for _ in 0..n.max(1) {
-        let ch = Endpoint::from_shared(uri.to_string())
+        let mut ep = Endpoint::from_shared(uri.to_string())
             .map_err(|e| format!("{uri}: {e}"))?
             .connect_timeout(Duration::from_secs(5))
-            .tcp_nodelay(true)
+            .tcp_nodelay(true);
+        if let Some(ca) = &sec.ca_pem {
+            use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+            let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+            if let Some((cert, key)) = &sec.identity {
+                tls = tls.identity(Identity::from_pem(cert, key));
+            }
+            if let Some(d) = &sec.domain {
+                tls = tls.domain_name(d.clone());
+            }
+            ep = ep.tls_config(tls).map_err(|e| format!("TLS: {e}"))?;
+        }
+        let ch = ep
             .connect()
             .await
             .map_err(|e| format!("cannot connect to {uri}: {e}"))?;
-        out.push(Client::from_channel(ch));
+        let mut c = Client::from_channel(ch);
+        if let Some(t) = &sec.token {
+            c = c.with_token(t).map_err(|e| e.to_string())?;
+        }
+        out.push(c);
     }
     Ok(out)
 }

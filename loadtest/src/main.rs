@@ -194,6 +194,44 @@ struct RunArgs {
     /// Client runtime threads (1 keeps the client's CPU use small on a shared machine).
     #[arg(long, default_value_t = 1)]
     client_threads: usize,
+    /// TLS: trust this CA (PEM); use an https:// target.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// Mutual TLS: client certificate chain (PEM); needs --tls-key.
+    #[arg(long, requires = "tls_key", requires = "tls_ca")]
+    tls_cert: Option<PathBuf>,
+    /// Mutual TLS: client private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// TLS server name to verify (default: the target's host).
+    #[arg(long, requires = "tls_ca")]
+    tls_domain: Option<String>,
+    /// Bearer token file (first line), sent as `authorization: Bearer <token>`.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+}
+
+fn security(a: &RunArgs) -> Result<grpc::Security, String> {
+    let read = |p: &PathBuf| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
+    Ok(grpc::Security {
+        ca_pem: a.tls_ca.as_ref().map(read).transpose()?,
+        identity: match (&a.tls_cert, &a.tls_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            _ => None,
+        },
+        domain: a.tls_domain.clone(),
+        token: match &a.token_file {
+            Some(f) => Some(
+                String::from_utf8_lossy(&read(f)?)
+                    .lines()
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_string(),
+            ),
+            None => None,
+        },
+    })
 }
 
 #[derive(Args, Debug)]
@@ -286,7 +324,7 @@ async fn run_cmd(a: RunArgs) -> Result<(), String> {
             max_outstanding: a.max_outstanding,
         },
     };
-    let mut clients = grpc::connect(&a.target, a.connections).await?;
+    let mut clients = grpc::connect(&a.target, a.connections, &security(&a)?).await?;
     let info = clients[0].model_info().await.map_err(|s| {
         format!(
             "GetModelInfo: {}: {}",
