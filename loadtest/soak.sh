@@ -7,7 +7,8 @@
 #
 #     loadtest/soak.sh                     # 5 minutes of load after the build, on 2 cores
 #
-# Passes when the steady client saw no error at all, the server never restarted, and RSS is
+# Passes when the steady client saw no error at all (no warm-up is excluded), the churn client's
+# requests did run into their deadlines, the server stayed up and exited 0 on SIGTERM, and RSS is
 # flat: the largest RSS of the last quarter of the run is within 5% + 8 MiB of the largest RSS of
 # the second quarter (the first quarter is warm-up: workspaces and allocator pools grow to their
 # working size). Also prints the least-squares RSS slope after the first quarter.
@@ -73,17 +74,24 @@ $LT run --target "$TARGET" --metrics-url off --features "$OUT/pairs.mkgp" -q --m
   --rate "$CHURN_RATE" --timeout "$CHURN_TIMEOUT" --warmup 0s --duration "${CHURN_SECS}s" \
   --json "$OUT/churn.json" > /dev/null &
 CHURN=$!
+set +e  # from here on every outcome is judged by the report below, not by set -e
 $LT run --target "$TARGET" --metrics-url "$METRICS" --features "$OUT/pairs.mkgp" --mode open \
-  --rate "$RATE" --warmup 5s --duration "$DURATION" --json "$OUT/steady.json" | tee "$OUT/steady.txt"
-wait $CHURN || true
-kill $SAMPLER 2>/dev/null || true
-curl -s "$METRICS" > "$OUT/metrics_end.txt" 2>/dev/null || true
+  --rate "$RATE" --warmup 0s --duration "$DURATION" --json "$OUT/steady.json" | tee "$OUT/steady.txt"
+wait $CHURN
+kill $SAMPLER 2>/dev/null
+curl -s "$METRICS" > "$OUT/metrics_end.txt" 2>/dev/null
 ALIVE=0; kill -0 $SERVER 2>/dev/null && ALIVE=1
-kill -TERM $SERVER; wait $SERVER || true
+kill -TERM $SERVER 2>/dev/null
+wait $SERVER
+SERVER_EXIT=$?
 
-python3 - "$OUT" "$ALIVE" <<'EOF'
-import csv, json, sys
-out, alive = sys.argv[1], sys.argv[2] == "1"
+python3 - "$OUT" "$ALIVE" "$SERVER_EXIT" <<'EOF'
+import csv, json, os, sys
+out, alive, server_exit = sys.argv[1], sys.argv[2] == "1", int(sys.argv[3])
+for f in ("steady.json", "churn.json", "rss.csv"):
+    if not os.path.exists(f"{out}/{f}"):
+        print(f"SOAK FAIL: {f} missing (a client failed to run)")
+        sys.exit(1)
 rows = [(float(t), int(r)) for t, r in csv.reader(open(f"{out}/rss.csv")) if t != "t_s"]
 steady = json.load(open(f"{out}/steady.json"))
 churn = json.load(open(f"{out}/churn.json"))
@@ -110,7 +118,10 @@ res = {
     "rss_max_q4_mib": last / 1024 if last else None,
     "rss_slope_kib_per_min": slope * 60, "server_alive": alive,
 }
-res["pass"] = bool(alive and not errors and steady["ok"] == steady["sent"] and flat)
+res["server_exit_after_sigterm"] = server_exit
+churned = sum(churn.get("errors", {}).get(c, 0) for c in ("DEADLINE_EXCEEDED", "CANCELLED"))
+res["pass"] = bool(alive and server_exit == 0 and not errors and steady["ok"] == steady["sent"]
+                   and flat and churned > 0)
 json.dump(res, open(f"{out}/soak.json", "w"), indent=1)
 print(json.dumps(res, indent=1))
 print("SOAK", "PASS" if res["pass"] else "FAIL")

@@ -11,20 +11,37 @@ use tonic::{Request, Status, Streaming};
 /// Largest message the client sends or accepts (the server has its own limit).
 pub const CLIENT_MAX_MESSAGE_BYTES: usize = 64 << 20;
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Client {
     inner: MatcherClient<Channel>,
     authorization: Option<AsciiMetadataValue>,
 }
 
+impl std::fmt::Debug for Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Client")
+            .field("token", &self.authorization.as_ref().map(|_| "<redacted>"))
+            .finish_non_exhaustive()
+    }
+}
+
 /// How to reach a server that uses TLS and/or a bearer token.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Default)]
 pub struct ConnectOptions {
     /// TLS settings (CA to trust, client identity for mutual TLS, server name); the URI should
     /// then be `https://`.
     pub tls: Option<ClientTlsConfig>,
     /// Sent as `authorization: Bearer <token>` on every call.
     pub token: Option<String>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ConnectOptions")
+            .field("tls", &self.tls)
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .finish()
+    }
 }
 
 /// Why [`Client::connect_with`] failed.
@@ -34,6 +51,10 @@ pub enum ConnectError {
     Transport(#[from] tonic::transport::Error),
     #[error("the token is not a valid header value")]
     Token,
+    #[error(
+        "TLS settings were given for `{0}`: use an https:// URI (tonic would connect in plaintext)"
+    )]
+    TlsNeedsHttps(String),
 }
 
 impl Client {
@@ -48,8 +69,12 @@ impl Client {
         uri: impl Into<String>,
         opts: ConnectOptions,
     ) -> Result<Client, ConnectError> {
-        let mut ep = Endpoint::from_shared(uri.into())?;
+        let uri = uri.into();
+        let mut ep = Endpoint::from_shared(uri.clone())?;
         if let Some(tls) = opts.tls {
+            if !uri.starts_with("https://") {
+                return Err(ConnectError::TlsNeedsHttps(uri));
+            }
             ep = ep.tls_config(tls)?;
         }
         let c = Client::from_channel(ep.connect().await?);
@@ -61,10 +86,10 @@ impl Client {
 
     /// The same client, sending `authorization: Bearer <token>` on every call.
     pub fn with_token(mut self, token: &str) -> Result<Client, ConnectError> {
-        self.authorization = Some(
-            AsciiMetadataValue::try_from(format!("Bearer {token}"))
-                .map_err(|_| ConnectError::Token)?,
-        );
+        let mut v = AsciiMetadataValue::try_from(format!("Bearer {token}"))
+            .map_err(|_| ConnectError::Token)?;
+        v.set_sensitive(true); // never HPACK-indexed, never printed
+        self.authorization = Some(v);
         Ok(self)
     }
 
@@ -86,7 +111,8 @@ impl Client {
         r
     }
 
-    /// The generated stub, for anything this wrapper does not cover.
+    /// The generated stub, for anything this wrapper does not cover (calls made through it do
+    /// not carry the bearer token).
     pub fn inner(&mut self) -> &mut MatcherClient<Channel> {
         &mut self.inner
     }

@@ -129,17 +129,11 @@ struct ServeArgs {
     #[arg(long, env = "MAKEGNN_TLS_CLIENT_CA", requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
     /// Require `authorization: Bearer <token>` on Matcher calls; the token is the file's first
-    /// line. Health and reflection stay open.
-    #[arg(long, env = "MAKEGNN_AUTH_TOKEN_FILE", conflicts_with = "auth_token")]
+    /// line. Health and reflection stay open. Without this flag the token may come from the
+    /// MAKEGNN_AUTH_TOKEN environment variable (no flag takes the token itself: command lines
+    /// are visible to every user of the machine).
+    #[arg(long, env = "MAKEGNN_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
-    /// Like --auth-token-file with the token itself (prefer the file: environments leak).
-    #[arg(
-        long = "auth-token-env",
-        env = "MAKEGNN_AUTH_TOKEN",
-        hide_env_values = true,
-        hide = true
-    )]
-    auth_token: Option<String>,
     /// Log filter (tracing EnvFilter syntax), e.g. "info" or "makegnn=debug".
     #[arg(long, env = "MAKEGNN_LOG", default_value = "info")]
     log: String,
@@ -162,19 +156,26 @@ fn security(a: &ServeArgs) -> Result<(Option<TlsFiles>, Option<Secret>), String>
         }),
         _ => None,
     };
-    let token = match (&a.auth_token_file, &a.auth_token) {
-        (Some(f), _) => {
+    let (token, source) = match &a.auth_token_file {
+        Some(f) => {
             let raw = read_file("--auth-token-file", f)?;
             let text = String::from_utf8(raw)
-                .map_err(|_| format!("{}: the token is not UTF-8", f.display()))?;
-            Some(text.lines().next().unwrap_or("").trim().to_string())
+                .map_err(|_| format!("--auth-token-file {}: not UTF-8", f.display()))?;
+            let first = text.lines().next().unwrap_or("").trim().to_string();
+            (Some(first), format!("--auth-token-file {}", f.display()))
         }
-        (None, Some(t)) => Some(t.trim().to_string()),
-        (None, None) => None,
+        None => (
+            std::env::var("MAKEGNN_AUTH_TOKEN")
+                .ok()
+                .map(|t| t.trim().to_string()),
+            "MAKEGNN_AUTH_TOKEN".to_string(),
+        ),
     };
     if let Some(t) = &token {
         if t.is_empty() || t.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
-            return Err("the auth token must be non-empty printable ASCII without spaces".into());
+            return Err(format!(
+                "{source}: the auth token must be non-empty printable ASCII without spaces"
+            ));
         }
     }
     Ok((tls, token.map(Secret)))
@@ -237,6 +238,13 @@ fn serve(a: ServeArgs) -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    let (tls, auth_token) = match security(&a) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let model = match Model::load(&a.weights) {
         Ok(m) => Arc::new(m),
         Err(e) => {
@@ -244,13 +252,6 @@ fn serve(a: ServeArgs) -> ExitCode {
                 "error: cannot load weights {}: {e}\n(pass --weights or set MAKEGNN_WEIGHTS)",
                 a.weights.display()
             );
-            return ExitCode::FAILURE;
-        }
-    };
-    let (tls, auth_token) = match security(&a) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: {e}");
             return ExitCode::FAILURE;
         }
     };

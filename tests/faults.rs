@@ -25,7 +25,8 @@ const POISON_WIDTH: f32 = 4099.0;
 /// worker's rayon pool, as a bug in the engine would.
 struct PanicOn {
     model: Arc<Model>,
-    panics: AtomicUsize,
+    /// The thread of every forward, in call order (a forward runs on its worker's rayon pool).
+    threads: std::sync::Mutex<Vec<std::thread::ThreadId>>,
 }
 
 impl Backend for PanicOn {
@@ -36,8 +37,10 @@ impl Backend for PanicOn {
         b: &ImageInput,
         opts: &MatchOptions,
     ) -> Result<MatchOutput, EngineError> {
+        if let Ok(mut t) = self.threads.lock() {
+            t.push(std::thread::current().id());
+        }
         if a.width == POISON_WIDTH {
-            self.panics.fetch_add(1, Ordering::SeqCst);
             // Scribble on the workspace first, as a crash half-way through a forward would.
             let _ = self.model.forward(ws, a, b, opts);
             panic!("injected engine fault");
@@ -60,13 +63,18 @@ async fn injected_panic_fails_only_its_request_and_the_worker_carries_on() {
     // One worker; the queue holds requests until 5 are queued, so the poisoned one sits in the
     // middle of a batch with good ones before and after it.
     let cfg = holding_config(5);
-    let t = TestServer::start_with_backend(cfg, |model| {
-        Arc::new(PanicOn {
+    let backend: Arc<std::sync::Mutex<Option<Arc<PanicOn>>>> = Arc::default();
+    let keep = Arc::clone(&backend);
+    let t = TestServer::start_with_backend(cfg, move |model| {
+        let b = Arc::new(PanicOn {
             model,
-            panics: AtomicUsize::new(0),
-        })
+            threads: Default::default(),
+        });
+        *keep.lock().unwrap() = Some(Arc::clone(&b));
+        b
     })
     .await;
+    let backend = backend.lock().unwrap().clone().expect("backend built");
     let cases = Cases::load(MODEL);
     let names = case_names(&cases);
     let good: Vec<Case> = names
@@ -112,6 +120,18 @@ async fn injected_panic_fails_only_its_request_and_the_worker_carries_on() {
         }
     }
     assert_eq!(t.server.stats().batches, 1, "all five went in one batch");
+    // The worker's pool was replaced after the panic: the pairs after the poisoned one ran on
+    // a new pool thread, the ones before it (and the poisoned one) on the old.
+    let threads = backend.threads.lock().unwrap().clone();
+    assert_eq!(threads.len(), 5, "{threads:?}");
+    assert!(
+        threads[0] == threads[1] && threads[1] == threads[2],
+        "{threads:?}"
+    );
+    assert!(
+        threads[3] != threads[2] && threads[3] == threads[4],
+        "{threads:?}"
+    );
     // The same worker, its state replaced, keeps giving exact answers.
     let c = t.client().await;
     for k in &good {
@@ -229,10 +249,12 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
     }
     assert!(ok_total > 0, "no steady request got through");
     // Everything admitted was either computed or dropped because its client left; nothing is
-    // stuck in the queue or in flight.
-    wait_until("queue and handlers drained", || {
+    // stuck in the queue, in a worker's batch or in flight.
+    wait_until("queue, batches and handlers drained", || {
         let s = t.server.stats();
-        s.queued == 0 && s.in_flight == 0
+        s.queued == 0
+            && s.in_flight == 0
+            && s.admitted == s.computed + s.skipped_cancelled + s.skipped_deadline
     })
     .await;
     let s = t.server.stats();

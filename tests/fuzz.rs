@@ -211,7 +211,7 @@ fn mutate_image(r: &mut Rng, im: &mut proto::Image) {
         6 => {
             // random bit patterns as f16 descriptors (NaN, infinities, subnormals)
             let n = im.keypoints.len() / 2;
-            let len = n * 32 * 2;
+            let len = n * model().config().descriptor_dim * 2;
             let bytes = (0..len).map(|_| r.next() as u8).collect();
             im.descriptors = Some(proto::image::Descriptors::F16Le(bytes));
         }

@@ -63,53 +63,116 @@ fn bad_weights_refuse_to_start() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Run `makegnn serve` with these extra flags; it must exit (not serve) within 30 s.
+fn serve_must_exit(flags: &[&std::ffi::OsStr]) -> (std::process::ExitStatus, String) {
+    let mut child = Command::new(BIN)
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "off",
+            "--weights",
+        ])
+        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
+        .args(flags)
+        .env_remove("MAKEGNN_TLS_CERT")
+        .env_remove("MAKEGNN_TLS_KEY")
+        .env_remove("MAKEGNN_TLS_CLIENT_CA")
+        .env_remove("MAKEGNN_AUTH_TOKEN_FILE")
+        .env_remove("MAKEGNN_AUTH_TOKEN")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{flags:?}: still running after 30 s (it should have refused to start)");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut err = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        use std::io::Read;
+        let _ = e.read_to_string(&mut err);
+    }
+    (status, err)
+}
+
 #[test]
 fn bad_security_flags_refuse_to_start() {
     let dir = std::env::temp_dir().join(format!("makegnn-badtls-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let junk = dir.join("junk.pem");
     std::fs::write(&junk, "not a certificate").unwrap();
+    let key = rcgen::KeyPair::generate().unwrap();
+    let cert = rcgen::CertificateParams::new(vec!["localhost".to_string()])
+        .unwrap()
+        .self_signed(&key)
+        .unwrap();
+    let (cert_pem, key_pem) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert_pem, cert.pem()).unwrap();
+    std::fs::write(&key_pem, key.serialize_pem()).unwrap();
     let empty_token = dir.join("token");
     std::fs::write(&empty_token, "\n").unwrap();
-    let weights = fixture_dir().join("tiny_makegnn.safetensors");
     let missing = dir.join("missing.pem");
+    let os = |s: &'static str| std::ffi::OsStr::new(s);
     let cases: Vec<(Vec<&std::ffi::OsStr>, &str)> = vec![
         (
             vec![
-                "--tls-cert".as_ref(),
+                os("--tls-cert"),
                 missing.as_os_str(),
-                "--tls-key".as_ref(),
-                junk.as_os_str(),
+                os("--tls-key"),
+                key_pem.as_os_str(),
             ],
-            "cannot read --tls-cert",
+            "error: cannot read --tls-cert",
         ),
         (
             vec![
-                "--tls-cert".as_ref(),
+                os("--tls-cert"),
                 junk.as_os_str(),
-                "--tls-key".as_ref(),
+                os("--tls-key"),
+                key_pem.as_os_str(),
+            ],
+            "error: TLS:",
+        ),
+        (
+            vec![
+                os("--tls-cert"),
+                cert_pem.as_os_str(),
+                os("--tls-key"),
                 junk.as_os_str(),
             ],
-            "TLS",
+            "error: TLS:",
         ),
-        (vec!["--tls-cert".as_ref(), junk.as_os_str()], "--tls-key"),
+        (vec![os("--tls-cert"), cert_pem.as_os_str()], "--tls-key"),
         (
-            vec!["--auth-token-file".as_ref(), empty_token.as_os_str()],
-            "auth token",
+            vec![os("--auth-token-file"), empty_token.as_os_str()],
+            "error: --auth-token-file",
         ),
     ];
     for (flags, want) in cases {
-        let out = Command::new(BIN)
-            .args(["serve", "--addr", "127.0.0.1:0", "--metrics-addr", "off"])
-            .arg("--weights")
-            .arg(&weights)
-            .args(&flags)
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{flags:?} started: {err}");
+        let (status, err) = serve_must_exit(&flags);
+        assert!(!status.success(), "{flags:?} exited 0: {err}");
         assert!(err.contains(want), "{flags:?}: {err}");
     }
+    // The valid pair is accepted (the refusals above are about the bad files, not the flags):
+    // with a bad client CA it still refuses, after reading both.
+    let (status, err) = serve_must_exit(&[
+        os("--tls-cert"),
+        cert_pem.as_os_str(),
+        os("--tls-key"),
+        key_pem.as_os_str(),
+        os("--tls-client-ca"),
+        junk.as_os_str(),
+    ]);
+    assert!(!status.success() && err.contains("error: TLS:"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

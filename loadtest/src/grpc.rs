@@ -47,6 +47,9 @@ pub async fn connect(uri: &str, n: usize, sec: &Security) -> Result<Vec<Client>,
             .connect_timeout(Duration::from_secs(5))
             .tcp_nodelay(true);
         if let Some(ca) = &sec.ca_pem {
+            if !uri.starts_with("https://") {
+                return Err(format!("--tls-ca given: use an https:// target, not {uri}"));
+            }
             use tonic::transport::{Certificate, ClientTlsConfig, Identity};
             let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
             if let Some((cert, key)) = &sec.identity {

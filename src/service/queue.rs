@@ -5,7 +5,8 @@
 //! at most `max_pairs`, at most `max_cost` keypoints but always at least one pair), so idle
 //! workers are not starved by one large batch. Jobs whose client went away are dropped without
 //! computing; jobs whose deadline passed are answered DEADLINE_EXCEEDED; both release their
-//! admission permit at once. A dispatched job keeps its permit until it has been answered.
+//! admission permit (cancelled ones at the next purge: when a worker next looks at the queue). A
+//! dispatched job keeps its permit until it is answered ([`Job::finish`]).
 
 use super::admission::Permit;
 use super::decode::DecodedRequest;
@@ -67,12 +68,19 @@ impl Job {
         self.reply.is_closed()
     }
 
+    /// Answer the request (the receiver may already be gone). The admission permit is released
+    /// first, so a client that sends its next request as soon as it has this answer finds the
+    /// capacity already free.
+    pub fn finish(self, answer: Result<JobResult, ServiceError>) {
+        let Job { reply, _permit, .. } = self;
+        drop(_permit);
+        let _ = reply.send(answer);
+    }
+
     /// Answer DEADLINE_EXCEEDED (the receiver may already be gone).
     pub fn answer_deadline(self, stage: &'static str) {
         let waited_ms = self.enqueued.elapsed().as_millis() as u64;
-        let _ = self
-            .reply
-            .send(Err(ServiceError::DeadlineExceeded { stage, waited_ms }));
+        self.finish(Err(ServiceError::DeadlineExceeded { stage, waited_ms }));
     }
 }
 

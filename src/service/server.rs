@@ -143,6 +143,38 @@ pub async fn start_with_backend(
         draining: drain_rx,
     });
 
+    // TLS material is checked before anything binds, so a bad certificate leaves no socket open.
+    let tls_builder = match &cfg.tls {
+        Some(tls) => {
+            use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+            let mut t = ServerTlsConfig::new()
+                .identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem))
+                // A peer that stalls its handshake gives its socket back after 10 s.
+                .timeout(Duration::from_secs(10));
+            if let Some(ca) = &tls.client_ca_pem {
+                t = t.client_ca_root(Certificate::from_pem(ca));
+            }
+            Some(
+                tonic::transport::Server::builder()
+                    .tls_config(t)
+                    .map_err(|e| {
+                        StartError::Tls(match std::error::Error::source(&e) {
+                            Some(src) => format!("{e}: {src}"),
+                            None => e.to_string(),
+                        })
+                    })?,
+            )
+        }
+        None => None,
+    };
+    if let Some(t) = &cfg.auth_token {
+        if t.0.is_empty() || t.0.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
+            return Err(StartError::Config(
+                "the auth token must be non-empty printable ASCII without spaces".into(),
+            ));
+        }
+    }
+
     // Listeners first, so a bad address fails before any thread starts.
     let listener = TcpListener::bind(cfg.addr)
         .await
@@ -189,18 +221,7 @@ pub async fn start_with_backend(
     let matcher = tonic::service::interceptor::InterceptedService::new(matcher, auth);
 
     let (stop_grpc, stop_grpc_rx) = oneshot::channel::<()>();
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = &cfg.tls {
-        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
-        let mut t =
-            ServerTlsConfig::new().identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem));
-        if let Some(ca) = &tls.client_ca_pem {
-            t = t.client_ca_root(Certificate::from_pem(ca));
-        }
-        builder = builder
-            .tls_config(t)
-            .map_err(|e| StartError::Tls(format!("{e}: {:?}", std::error::Error::source(&e))))?;
-    }
+    let mut builder = tls_builder.unwrap_or_else(tonic::transport::Server::builder);
     if let Some(age) = cfg.max_connection_age {
         builder = builder
             .max_connection_age(age)

@@ -177,7 +177,7 @@ fn run_batch(backend: &dyn Backend, st: &mut WorkerState, metrics: &Metrics, bat
             )
         });
         // The client may have gone while we computed; nothing to do then.
-        let _ = job.reply.send(answer);
+        job.finish(answer);
     }
 }
 
@@ -242,7 +242,17 @@ impl WorkerPool {
                     let _ = ready.send(Ok(()));
                     drop(ready);
                     while let Some(batch) = queue.next_batch() {
-                        run_batch(backend.as_ref(), &mut st, &metrics, batch);
+                        // Engine panics are caught per pair inside run_batch; this outer guard
+                        // keeps the worker alive should anything else in it panic (the batch's
+                        // unanswered jobs are dropped, their handlers answer INTERNAL).
+                        let r = catch_unwind(AssertUnwindSafe(|| {
+                            run_batch(backend.as_ref(), &mut st, &metrics, batch)
+                        }));
+                        if let Err(p) = r {
+                            metrics.on_worker_panic();
+                            tracing::error!(worker = w, panic = %panic_message(p.as_ref()), "worker panicked outside the engine; state replaced");
+                            st.replace();
+                        }
                     }
                     tracing::debug!(worker = w, "worker stopped");
                 })?;
