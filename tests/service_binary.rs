@@ -44,27 +44,19 @@ fn bad_weights_refuse_to_start() {
     f[last] ^= 0x10;
     std::fs::write(&flipped, &f).unwrap();
     for w in [dir.join("missing.safetensors"), truncated, flipped] {
-        let out = Command::new(BIN)
-            .args([
-                "serve",
-                "--addr",
-                "127.0.0.1:0",
-                "--metrics-addr",
-                "off",
-                "--weights",
-            ])
-            .arg(&w)
-            .output()
-            .unwrap();
-        assert!(!out.status.success(), "{w:?} started");
-        let err = String::from_utf8_lossy(&out.stderr);
+        let (status, err) = serve_must_exit(&w, &[]);
+        assert!(!status.success(), "{w:?} started");
         assert!(err.contains("cannot load weights"), "{err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Run `makegnn serve` with these extra flags; it must exit (not serve) within 30 s.
-fn serve_must_exit(flags: &[&std::ffi::OsStr]) -> (std::process::ExitStatus, String) {
+/// Run `makegnn serve --weights WEIGHTS` with these extra flags; it must exit (not serve)
+/// within 30 s. Returns the exit status and stderr.
+fn serve_must_exit(
+    weights: &std::path::Path,
+    flags: &[&std::ffi::OsStr],
+) -> (std::process::ExitStatus, String) {
     let mut child = Command::new(BIN)
         .args([
             "serve",
@@ -74,7 +66,7 @@ fn serve_must_exit(flags: &[&std::ffi::OsStr]) -> (std::process::ExitStatus, Str
             "off",
             "--weights",
         ])
-        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
+        .arg(weights)
         .args(flags)
         .env_remove("MAKEGNN_TLS_CERT")
         .env_remove("MAKEGNN_TLS_KEY")
@@ -123,6 +115,7 @@ fn bad_security_flags_refuse_to_start() {
     std::fs::write(&empty_token, "\n").unwrap();
     let missing = dir.join("missing.pem");
     let os = |s: &'static str| std::ffi::OsStr::new(s);
+    let weights = fixture_dir().join("tiny_makegnn.safetensors");
     let cases: Vec<(Vec<&std::ffi::OsStr>, &str)> = vec![
         (
             vec![
@@ -158,20 +151,23 @@ fn bad_security_flags_refuse_to_start() {
         ),
     ];
     for (flags, want) in cases {
-        let (status, err) = serve_must_exit(&flags);
+        let (status, err) = serve_must_exit(&weights, &flags);
         assert!(!status.success(), "{flags:?} exited 0: {err}");
         assert!(err.contains(want), "{flags:?}: {err}");
     }
     // The valid pair is accepted (the refusals above are about the bad files, not the flags):
     // with a bad client CA it still refuses, after reading both.
-    let (status, err) = serve_must_exit(&[
-        os("--tls-cert"),
-        cert_pem.as_os_str(),
-        os("--tls-key"),
-        key_pem.as_os_str(),
-        os("--tls-client-ca"),
-        junk.as_os_str(),
-    ]);
+    let (status, err) = serve_must_exit(
+        &weights,
+        &[
+            os("--tls-cert"),
+            cert_pem.as_os_str(),
+            os("--tls-key"),
+            key_pem.as_os_str(),
+            os("--tls-client-ca"),
+            junk.as_os_str(),
+        ],
+    );
     assert!(!status.success() && err.contains("error: TLS:"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
