@@ -9,8 +9,10 @@ Oxford graffiti 1 -> 3 (H1to3p.xml); (c) ``tum``: the 58 TUM fr3 office pairs wi
 Metrics as in SuperGlue's evaluation: precision (homography: reprojection error < 3 px; pose:
 symmetric epipolar distance < 5e-4 in normalised coordinates), recall of the GT matches
 (homography sets), matching score = correct matches / keypoints of image 0, homography AUC of the
-mean corner error at 1/3/5/10 px (cv2.findHomography RANSAC 3 px), pose AUC of max(angle error R,
-angle error t) at 5/10/20 degrees (essential matrix RANSAC, 1 px / mean focal, conf 0.99999).
+mean corner error at 1/3/5/10 px (cv2.findHomography, 3 px, RANSAC and USAC-MAGSAC, OpenCV RNG
+seeded 0 per call), pose AUC of max(angle error R, angle error t) at 5/10/20 degrees (essential
+matrix, RANSAC and USAC-MAGSAC, 1 px / mean focal, conf 0.99999). Models are also reported at the
+--sweep match thresholds.
 ``--weights`` takes safetensors files or training checkpoints, optionally as LABEL=PATH, repeated.
 """
 
@@ -50,7 +52,7 @@ def load_any(path: str) -> MaKeGNN:
 def model_matcher(model: MaKeGNN, ratio: float, threshold: float):
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) == 0:
-            return np.full(len(f0["kpts"]), -1)
+            return np.full(len(f0["kpts"]), -1), np.zeros(len(f0["kpts"]), np.float32)
         d = {"kpts0": torch.from_numpy(f0["kpts"])[None], "kpts1": torch.from_numpy(f1["kpts"])[None],
              "desc0": torch.from_numpy(f0["desc"])[None], "desc1": torch.from_numpy(f1["desc"])[None],
              "scores0": torch.from_numpy(f0["scores"])[None],
@@ -59,14 +61,14 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float):
              "size1": torch.tensor([f1["size"]], dtype=torch.float32)}
         with torch.no_grad():
             out = model(d, ratio=ratio, threshold=threshold)
-        return out["matches0"][0].numpy()
+        return out["matches0"][0].numpy(), out["mscores0"][0].numpy()
     return match
 
 
 def nn_matcher(ratio: float | None, mutual: bool):
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) < 2:
-            return np.full(len(f0["kpts"]), -1)
+            return np.full(len(f0["kpts"]), -1), None
         sim = f0["desc"] @ f1["desc"].T  # unit vectors: dist^2 = 2 - 2 sim
         dist = np.sqrt(np.maximum(2 - 2 * sim, 0))
         part = np.argpartition(dist, 1, axis=1)[:, :2]
@@ -80,7 +82,7 @@ def nn_matcher(ratio: float | None, mutual: bool):
         if mutual:
             nn1 = dist.argmin(0)
             ok &= nn1[nn] == np.arange(len(nn))
-        return np.where(ok, nn, -1)
+        return np.where(ok, nn, -1), None
     return match
 
 
@@ -170,15 +172,19 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
     recall = float(((m0 == gt0) & (gt0 >= 0)).sum()) / max(1, n_gt)
     w, h = pair["f0"]["size"]
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-    cerr = np.inf
-    if len(i) >= 4:
-        Hest, _ = cv2.findHomography(p0, p1, cv2.RANSAC, 3.0, maxIters=10000, confidence=0.9999)
-        if Hest is not None:
-            a, _ = D.warp_points(Hest, corners)
-            b, _ = D.warp_points(H, corners)
-            cerr = float(np.linalg.norm(a - b, axis=1).mean())
+    errs = {}
+    for key, method in [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]:
+        cerr = np.inf
+        if len(i) >= 4:
+            cv2.setRNGSeed(0)
+            Hest, _ = cv2.findHomography(p0, p1, method, 3.0, maxIters=10000, confidence=0.9999)
+            if Hest is not None:
+                a, _ = D.warp_points(Hest, corners)
+                b, _ = D.warp_points(H, corners)
+                cerr = float(np.linalg.norm(a - b, axis=1).mean())
+        errs[key] = cerr
     return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
-            "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)), "err": cerr}
+            "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)), **errs}
 
 
 def to_norm(p, K):
@@ -208,13 +214,14 @@ def angle_error_vec(v1, v2):
     return np.rad2deg(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0)))
 
 
-def estimate_pose(n0, n1, K0, K1, thresh=1.0, conf=0.99999):
+def estimate_pose(n0, n1, K0, K1, thresh=1.0, conf=0.99999, method=cv2.RANSAC):
     if len(n0) < 5:
         return None
     f = np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
     try:
+        cv2.setRNGSeed(0)
         E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh / f, prob=conf,
-                                       method=cv2.RANSAC)
+                                       method=method)
     except cv2.error:  # degenerate sample (e.g. all matches on a line)
         return None
     if E is None:
@@ -234,46 +241,56 @@ def pose_metrics(pair: dict, m0: np.ndarray) -> dict:
     n1 = to_norm(k1[m0[i]].astype(np.float64), pair["K1"])
     T = pair["T"]
     correct = epipolar_error(n0, n1, T) < 5e-4 if len(i) else np.zeros(0, bool)
-    ret = estimate_pose(n0, n1, pair["K0"], pair["K1"])
-    err = np.inf
-    if ret is not None:
-        R, t = ret
-        et = angle_error_vec(t, T[:3, 3])
-        et = min(et, 180 - et)
-        err = max(angle_error_mat(R, T[:3, :3]), et)
+    errs = {}
+    for key, method in [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]:
+        ret = estimate_pose(n0, n1, pair["K0"], pair["K1"], method=method)
+        err = np.inf
+        if ret is not None:
+            R, t = ret
+            et = angle_error_vec(t, T[:3, 3])
+            et = min(et, 180 - et)
+            err = max(angle_error_mat(R, T[:3, :3]), et)
+        errs[key] = err
     return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
-            "recall": float("nan"), "ms": float(correct.sum()) / max(1, len(k0)), "err": err}
+            "recall": float("nan"), "ms": float(correct.sum()) / max(1, len(k0)), **errs}
 
 
 # ----------------------------------------------------------------------------- main
 
-def run(sets, methods):
-    res = {}
+def run(sets, methods, threshold: float, sweep: list[float]):
+    """Metrics per (set, method) at the match threshold; for the models also at every sweep
+    threshold, from the same forward pass (a match survives threshold t iff its score > t: the
+    mutual check does not depend on t), as (set, "method @ t")."""
+    res, swept = {}, {}
     for sname, (pairs, kind) in sets.items():
+        metrics = homography_metrics if kind == "H" else pose_metrics
         for mname, fn in methods.items():
             t = time.time()
-            rows = [(homography_metrics if kind == "H" else pose_metrics)(p, fn(p["f0"], p["f1"]))
-                    for p in pairs]
+            outs = [fn(p["f0"], p["f1"]) for p in pairs]
             dt = (time.time() - t) / len(pairs)
+            rows = [metrics(p, m0 if s0 is None else np.where(s0 > threshold, m0, -1))
+                    for p, (m0, s0) in zip(pairs, outs)]
             res[(sname, mname)] = {"rows": rows, "s_per_pair": dt, "kind": kind}
+            if outs and outs[0][1] is not None:
+                for th in sweep:
+                    swept[(sname, f"{mname} @ {th:g}")] = {
+                        "rows": [metrics(p, np.where(s0 > th, m0, -1))
+                                 for p, (m0, s0) in zip(pairs, outs)],
+                        "s_per_pair": dt, "kind": kind}
             print(f"{sname:8s} {mname:24s} {dt:.3f} s/pair", flush=True)
-    return res
+    return res, swept
 
 
 def summarise(res):
-    lines = ["| set | method | pairs | matches | precision | recall | matching score | AUC | s/pair |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | method | pairs | matches | precision | recall | matching score "
+             "| AUC (RANSAC) | AUC (USAC-MAGSAC) | s/pair |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for (s, m), r in res.items():
         rows = r["rows"]
-        errs = [x["err"] for x in rows]
-        if r["kind"] == "H":
-            th = [1, 3, 5, 10]
-            a = auc(errs, th)
-            astr = " / ".join(f"{100 * x:.1f}" for x in a) + " (@1/3/5/10 px)"
-        else:
-            th = [5, 10, 20]
-            a = auc(errs, th)
-            astr = " / ".join(f"{100 * x:.1f}" for x in a) + " (@5/10/20 deg)"
+        th, unit = ([1, 3, 5, 10], " (@1/3/5/10 px)") if r["kind"] == "H" else \
+            ([5, 10, 20], " (@5/10/20 deg)")
+        astr = " | ".join(" / ".join(f"{100 * x:.1f}" for x in auc([x[key] for x in rows], th))
+                          + unit for key in ("err", "err_magsac"))
         rec = np.mean([x["recall"] for x in rows])
         lines.append(f"| {s} | {m} | {len(rows)} | {np.mean([x['matches'] for x in rows]):.0f} | "
                      f"{100 * np.mean([x['precision'] for x in rows]):.1f} | "
@@ -321,7 +338,10 @@ def main() -> None:
                     help="BCAS sampling ratio (training ratio by default; the service default "
                     "is 128/2000 for 2000 keypoints)")
     ap.add_argument("--threshold", type=float, default=0.2)
+    ap.add_argument("--sweep", default="0.1,0.3,0.5,0.7",
+                    help="further match thresholds reported for the models (same forward pass)")
     args = ap.parse_args()
+    sweep = [float(x) for x in args.sweep.split(",") if x]
     t = time.time()
     want = args.sets.split(",")
     sets = {}
@@ -335,9 +355,12 @@ def main() -> None:
     methods = {"NN + ratio 0.8": nn_matcher(0.8, False), "mutual NN": nn_matcher(None, True)}
     for w in args.weights:
         label, path = w.split("=", 1) if "=" in w else (os.path.basename(w), w)
-        methods[label] = model_matcher(load_any(path), args.ratio, args.threshold)
-    res = run(sets, methods)
+        methods[label] = model_matcher(load_any(path), args.ratio, min([args.threshold, *sweep]))
+    res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)
+    if swept:
+        table += ("\n\nThe models at other match thresholds (same forward pass; the table above "
+                  f"is at {args.threshold:g}):\n\n" + summarise(swept))
     header = (f"# Matching evaluation\n\n{args.n} RootSIFT keypoints per image; BCAS ratio "
               f"{args.ratio:.4f}; match threshold {args.threshold}. weights: "
               f"{', '.join(args.weights) or 'none'}\n\n")

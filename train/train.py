@@ -220,6 +220,10 @@ def main() -> None:
     ap.add_argument("--init", choices=["matching", "default"], default="matching",
                     help="matching: residual branches zero, final projection 14 x identity "
                          "(model.MaKeGNN.init_for_matching); default: PyTorch's init")
+    ap.add_argument("--init-from", default=None, metavar="SAFETENSORS",
+                    help="start from these weights (an f16/f32 export, BatchNorm statistics "
+                         "included and kept frozen) instead of --init; the step counter starts "
+                         "at 0 and exports count train_steps from the file's train_steps")
     ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--lr-min-ratio", type=float, default=0.1)
@@ -254,7 +258,19 @@ def main() -> None:
     cfg = make_config(args.config)
     torch.manual_seed(args.seed)
     model = MaKeGNN(cfg)
-    if args.init == "matching":
+    base_steps = 0
+    if args.init_from is not None:
+        from export import load_model
+
+        loaded = load_model(args.init_from)
+        assert loaded.cfg == cfg, f"{args.init_from} is not the --config {args.config} model"
+        model.load_state_dict(loaded.state_dict())
+        from safetensors import safe_open
+
+        with safe_open(args.init_from, "pt") as f:
+            base_steps = int(f.metadata().get("train_steps", "0"))
+        args.freeze_bn_at = 0  # the file's statistics were frozen in training: keep them
+    elif args.init == "matching":
         model.init_for_matching(14.0)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     rng = np.random.default_rng([args.seed, 987654321])
@@ -290,7 +306,17 @@ def main() -> None:
                default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
-    bn_frozen = 0 <= args.freeze_bn_at <= step
+    bn_frozen = 0 <= args.freeze_bn_at <= step or args.init_from is not None
+    if args.init_from is not None and step == 0:
+        # the starting point's validation: best.safetensors is written only when a later
+        # validation beats it
+        row = {"step": 0, "init_from": args.init_from, "base_steps": base_steps,
+               **validate(model, val_pairs, k, args.sinkhorn_iters), "time": time.time()}
+        best = row["val_precision"] * row["val_recall"]
+        log.append(row)
+        with open(log_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(" ".join(f"{kk}={v}" for kk, v in row.items() if kk != "time"), flush=True)
     set_train_mode(model, bn_frozen)
     from tqdm import tqdm
 
@@ -352,7 +378,8 @@ def main() -> None:
                 if score > best:
                     best = score
                     save_model(model, best_path, f16=True, name=args.name,
-                               version=f"step{step}", extra={"train_steps": str(step)})
+                               version=f"step{base_steps + step}",
+                               extra={"train_steps": str(base_steps + step)})
             log.append(row)
             with open(log_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -363,8 +390,9 @@ def main() -> None:
         if (step % args.log_every == 0 and time.time() - t_last_ckpt > args.ckpt_minutes * 60) \
                 or step == args.steps:
             save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args)
-            save_model(model, args.export, f16=True, name=args.name, version=f"step{step}",
-                       extra={"train_steps": str(step)})
+            save_model(model, args.export, f16=True, name=args.name,
+                       version=f"step{base_steps + step}",
+                       extra={"train_steps": str(base_steps + step)})
             t_last_ckpt = time.time()
             bar.write(f"checkpoint step {step}; model {train_time:.0f}s, data "
                       f"{pool.gen_time:.0f}s for {pool.gen_pairs} pairs")
