@@ -36,6 +36,8 @@ from export import load_model  # noqa: E402
 from model import Config, MaKeGNN  # noqa: E402
 
 DEV = os.path.join(D.DATA_ROOT, "dev")
+# every AUC is reported per estimator: result key -> OpenCV method
+ESTIMATORS = [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]
 
 
 # ----------------------------------------------------------------------------- models / matchers
@@ -173,7 +175,7 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
     w, h = pair["f0"]["size"]
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
     errs = {}
-    for key, method in [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]:
+    for key, method in ESTIMATORS:
         cerr = np.inf
         if len(i) >= 4:
             cv2.setRNGSeed(0)
@@ -242,7 +244,7 @@ def pose_metrics(pair: dict, m0: np.ndarray) -> dict:
     T = pair["T"]
     correct = epipolar_error(n0, n1, T) < 5e-4 if len(i) else np.zeros(0, bool)
     errs = {}
-    for key, method in [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]:
+    for key, method in ESTIMATORS:
         ret = estimate_pose(n0, n1, pair["K0"], pair["K1"], method=method)
         err = np.inf
         if ret is not None:
@@ -268,15 +270,16 @@ def run(sets, methods, threshold: float, sweep: list[float]):
             t = time.time()
             outs = [fn(p["f0"], p["f1"]) for p in pairs]
             dt = (time.time() - t) / len(pairs)
-            rows = [metrics(p, m0 if s0 is None else np.where(s0 > threshold, m0, -1))
-                    for p, (m0, s0) in zip(pairs, outs)]
-            res[(sname, mname)] = {"rows": rows, "s_per_pair": dt, "kind": kind}
-            if outs and outs[0][1] is not None:
-                for th in sweep:
-                    swept[(sname, f"{mname} @ {th:g}")] = {
-                        "rows": [metrics(p, np.where(s0 > th, m0, -1))
+
+            def at(th):  # the matches whose score passes th (all of them for the baselines)
+                return {"rows": [metrics(p, m0 if s0 is None else np.where(s0 > th, m0, -1))
                                  for p, (m0, s0) in zip(pairs, outs)],
                         "s_per_pair": dt, "kind": kind}
+
+            res[(sname, mname)] = at(threshold)
+            if outs and outs[0][1] is not None:
+                for th in sweep:
+                    swept[(sname, f"{mname} @ {th:g}")] = at(th)
             print(f"{sname:8s} {mname:24s} {dt:.3f} s/pair", flush=True)
     return res, swept
 
@@ -290,7 +293,7 @@ def summarise(res):
         th, unit = ([1, 3, 5, 10], " (@1/3/5/10 px)") if r["kind"] == "H" else \
             ([5, 10, 20], " (@5/10/20 deg)")
         astr = " | ".join(" / ".join(f"{100 * x:.1f}" for x in auc([x[key] for x in rows], th))
-                          + unit for key in ("err", "err_magsac"))
+                          + unit for key, _ in ESTIMATORS)
         rec = np.mean([x["recall"] for x in rows])
         lines.append(f"| {s} | {m} | {len(rows)} | {np.mean([x['matches'] for x in rows]):.0f} | "
                      f"{100 * np.mean([x['precision'] for x in rows]):.1f} | "

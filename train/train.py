@@ -197,6 +197,12 @@ def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int) -> dict:
             "val_matches": pred / max(1, len(pairs))}
 
 
+def export_snapshot(path: str, model, name: str, train_steps: int) -> None:
+    """f16 safetensors of the current weights, versioned by the total training steps."""
+    save_model(model, path, f16=True, name=name, version=f"step{train_steps}",
+               extra={"train_steps": str(train_steps)})
+
+
 def save_checkpoint(path, model, opt, step, cfg, rng, log, args):
     ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
           "config": dataclasses.asdict(cfg), "rng_numpy": rng.bit_generator.state,
@@ -306,7 +312,7 @@ def main() -> None:
                default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
-    bn_frozen = 0 <= args.freeze_bn_at <= step or args.init_from is not None
+    bn_frozen = 0 <= args.freeze_bn_at <= step
     if args.init_from is not None and step == 0:
         # the starting point's validation: best.safetensors is written only when a later
         # validation beats it
@@ -377,9 +383,7 @@ def main() -> None:
                 score = row["val_precision"] * row["val_recall"]
                 if score > best:
                     best = score
-                    save_model(model, best_path, f16=True, name=args.name,
-                               version=f"step{base_steps + step}",
-                               extra={"train_steps": str(base_steps + step)})
+                    export_snapshot(best_path, model, args.name, base_steps + step)
             log.append(row)
             with open(log_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -390,9 +394,7 @@ def main() -> None:
         if (step % args.log_every == 0 and time.time() - t_last_ckpt > args.ckpt_minutes * 60) \
                 or step == args.steps:
             save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args)
-            save_model(model, args.export, f16=True, name=args.name,
-                       version=f"step{base_steps + step}",
-                       extra={"train_steps": str(base_steps + step)})
+            export_snapshot(args.export, model, args.name, base_steps + step)
             t_last_ckpt = time.time()
             bar.write(f"checkpoint step {step}; model {train_time:.0f}s, data "
                       f"{pool.gen_time:.0f}s for {pool.gen_pairs} pairs")
