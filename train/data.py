@@ -16,7 +16,9 @@ unmatched, -2 ignored, gt_matches1 likewise, and H (3,3) mapping image-0 pixels 
 from __future__ import annotations
 
 import argparse
+import functools
 import glob
+import multiprocessing
 import os
 import time
 
@@ -343,6 +345,12 @@ def stats(p: dict) -> dict:
             "ignored": int((g == -2).sum())}
 
 
+def _gen_shard(out: str, photos: list[str], seed: int, n: int, s: int) -> int:
+    cv2.setNumThreads(1)
+    write_shard(out, s, photos, seed, n)
+    return s
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -351,6 +359,7 @@ def main() -> None:
     g.add_argument("--n", type=int, default=512)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--shards", default="0:8")
+    g.add_argument("--jobs", type=int, default=1, help="processes, one shard each at a time")
     v = sub.add_parser("show", help="draw a few pairs with GT matches to a PNG")
     v.add_argument("--out", default="/tmp/pairs.png")
     v.add_argument("--n", type=int, default=512)
@@ -360,10 +369,12 @@ def main() -> None:
     if args.cmd == "gen":
         a, b = (int(x) for x in args.shards.split(":"))
         t = time.time()
-        for s in range(a, b):
-            write_shard(args.out, s, photos, args.seed, args.n)
-            dt = time.time() - t
-            print(f"shard {s}: {(s - a + 1) * SHARD / dt:.2f} pairs/s", flush=True)
+        job = functools.partial(_gen_shard, args.out, photos, args.seed, args.n)
+        with multiprocessing.Pool(args.jobs) as pool:
+            # in order, so shards become available to a training run from the front
+            for done, s in enumerate(pool.imap(job, range(a, b)), 1):
+                dt = time.time() - t
+                print(f"shard {s}: {done * SHARD / dt:.2f} pairs/s", flush=True)
     else:
         rows = []
         for i in range(args.count):

@@ -35,7 +35,7 @@ def export_tensors(model: MaKeGNN, f16: bool = False) -> dict[str, torch.Tensor]
     for name, t in model.state_dict().items():
         if name.endswith("num_batches_tracked"):
             continue
-        t = t.detach().to(torch.float16 if f16 else torch.float32).contiguous()
+        t = t.detach().cpu().to(torch.float16 if f16 else torch.float32).contiguous()
         out[name] = t
     return out
 

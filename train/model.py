@@ -214,10 +214,10 @@ def sample_matchable(p: torch.Tensor, gamma: torch.Tensor, radius: float, k: int
     """
     n = p.shape[0]
     g = gamma.detach().to(torch.float64)
-    idx = torch.arange(n)
+    idx = torch.arange(n, device=p.device)
     p64 = p.detach().to(torch.float64)
     r2 = radius * radius
-    survive = torch.ones(n, dtype=torch.bool)
+    survive = torch.ones(n, dtype=torch.bool, device=p.device)
     if r2 > 0:
         for s in range(0, n, 1024):
             ps = p64[s : s + 1024]
@@ -401,8 +401,8 @@ def extract_matches(log_p: torch.Tensor, threshold: float) -> dict:
     inner = log_p[:, :-1, :-1]
     max0, idx0 = inner.max(2)
     max1, idx1 = inner.max(1)
-    ar0 = torch.arange(idx0.shape[1])[None]
-    ar1 = torch.arange(idx1.shape[1])[None]
+    ar0 = torch.arange(idx0.shape[1], device=log_p.device)[None]
+    ar1 = torch.arange(idx1.shape[1], device=log_p.device)[None]
     mutual0 = ar0 == idx1.gather(1, idx0)
     mutual1 = ar1 == idx0.gather(1, idx1)
     zero = inner.new_tensor(0.0)

@@ -35,6 +35,7 @@ from export import save_model  # noqa: E402
 from model import Config, MaKeGNN  # noqa: E402
 
 EPS = 1e-6
+DEVICE = torch.device("cpu")  # --device
 
 
 def make_config(name: str) -> Config:
@@ -49,7 +50,7 @@ def to_batch(pairs: list[dict]) -> dict:
         out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.int64))
     size = torch.tensor([[D.WIDTH, D.HEIGHT]] * len(pairs), dtype=torch.float32)
     out["size0"], out["size1"] = size, size.clone()
-    return out
+    return {k: v.to(DEVICE) for k, v in out.items()}
 
 
 def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> torch.Tensor:
@@ -251,7 +252,12 @@ def main() -> None:
     ap.add_argument("--bn-pairs", type=int, default=64)
     ap.add_argument("--val-every", type=int, default=250, help="eval-mode validation period")
     ap.add_argument("--val-pairs", type=int, default=32)
+    ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = torch.device(args.device)
+    torch.set_num_threads(args.threads)
     if args.cache is None:
         args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}"
     if args.export is None:
@@ -278,6 +284,7 @@ def main() -> None:
         args.freeze_bn_at = 0  # the file's statistics were frozen in training: keep them
     elif args.init == "matching":
         model.init_for_matching(14.0)
+    model.to(DEVICE)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     rng = np.random.default_rng([args.seed, 987654321])
     step, log = 0, []
