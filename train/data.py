@@ -345,12 +345,6 @@ def stats(p: dict) -> dict:
             "ignored": int((g == -2).sum())}
 
 
-def _gen_shard(out: str, photos: list[str], seed: int, n: int, s: int) -> int:
-    cv2.setNumThreads(1)
-    write_shard(out, s, photos, seed, n)
-    return s
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -369,10 +363,10 @@ def main() -> None:
     if args.cmd == "gen":
         a, b = (int(x) for x in args.shards.split(":"))
         t = time.time()
-        job = functools.partial(_gen_shard, args.out, photos, args.seed, args.n)
-        with multiprocessing.Pool(args.jobs) as pool:
+        job = functools.partial(write_shard, args.out, photos=photos, seed=args.seed, n=args.n)
+        with multiprocessing.Pool(args.jobs) as pool:  # forked: cv2 stays at one thread
             # in order, so shards become available to a training run from the front
-            for done, s in enumerate(pool.imap(job, range(a, b)), 1):
+            for done, (s, _) in enumerate(zip(range(a, b), pool.imap(job, range(a, b))), 1):
                 dt = time.time() - t
                 print(f"shard {s}: {done * SHARD / dt:.2f} pairs/s", flush=True)
     else:
