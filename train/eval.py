@@ -12,7 +12,8 @@ symmetric epipolar distance < 5e-4 in normalised coordinates), recall of the GT 
 mean corner error at 1/3/5/10 px (cv2.findHomography, 3 px, RANSAC and USAC-MAGSAC, OpenCV RNG
 seeded 0 per call), pose AUC of max(angle error R, angle error t) at 5/10/20 degrees (essential
 matrix, RANSAC and USAC-MAGSAC, 1 px / mean focal, conf 0.99999). Models are also reported at the
---sweep match thresholds.
+--sweep match thresholds, and every model minus every baseline with a 95% paired-bootstrap
+interval over pairs (``paired_deltas``).
 ``--weights`` takes safetensors files or training checkpoints, optionally as LABEL=PATH, repeated.
 """
 
@@ -51,7 +52,19 @@ def load_any(path: str) -> MaKeGNN:
     return model.eval()
 
 
-def model_matcher(model: MaKeGNN, ratio: float, threshold: float):
+class Matcher:
+    """A matching method: ``fn(f0, f1) -> (matches0, scores0)``. ``scored`` methods (the models)
+    return a score per match, so they can be re-thresholded (``--sweep``); the baselines return
+    ``None`` scores and are reported as they are."""
+
+    def __init__(self, fn, scored: bool):
+        self.fn, self.scored = fn, scored
+
+    def __call__(self, f0, f1):
+        return self.fn(f0, f1)
+
+
+def model_matcher(model: MaKeGNN, ratio: float, threshold: float) -> Matcher:
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) == 0:
             return np.full(len(f0["kpts"]), -1), np.zeros(len(f0["kpts"]), np.float32)
@@ -64,10 +77,10 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float):
         with torch.no_grad():
             out = model(d, ratio=ratio, threshold=threshold)
         return out["matches0"][0].numpy(), out["mscores0"][0].numpy()
-    return match
+    return Matcher(match, scored=True)
 
 
-def nn_matcher(ratio: float | None, mutual: bool):
+def nn_matcher(ratio: float | None, mutual: bool) -> Matcher:
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) < 2:
             return np.full(len(f0["kpts"]), -1), None
@@ -85,7 +98,7 @@ def nn_matcher(ratio: float | None, mutual: bool):
             nn1 = dist.argmin(0)
             ok &= nn1[nn] == np.arange(len(nn))
         return np.where(ok, nn, -1), None
-    return match
+    return Matcher(match, scored=False)
 
 
 # ----------------------------------------------------------------------------- data
@@ -272,12 +285,12 @@ def run(sets, methods, threshold: float, sweep: list[float]):
             dt = (time.time() - t) / len(pairs)
 
             def at(th):  # the matches whose score passes th (all of them for the baselines)
-                return {"rows": [metrics(p, m0 if s0 is None else np.where(s0 > th, m0, -1))
+                return {"rows": [metrics(p, np.where(s0 > th, m0, -1) if fn.scored else m0)
                                  for p, (m0, s0) in zip(pairs, outs)],
-                        "s_per_pair": dt, "kind": kind}
+                        "s_per_pair": dt, "kind": kind, "scored": fn.scored}
 
             res[(sname, mname)] = at(threshold)
-            if outs and outs[0][1] is not None:
+            if fn.scored:
                 for th in sweep:
                     swept[(sname, f"{mname} @ {th:g}")] = at(th)
             print(f"{sname:8s} {mname:24s} {dt:.3f} s/pair", flush=True)
@@ -299,6 +312,41 @@ def summarise(res):
                      f"{100 * np.mean([x['precision'] for x in rows]):.1f} | "
                      f"{'-' if np.isnan(rec) else f'{100 * rec:.1f}'} | "
                      f"{100 * np.mean([x['ms'] for x in rows]):.1f} | {astr} | {r['s_per_pair']:.3f} |")
+    return "\n".join(lines)
+
+
+def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0) -> str:
+    """Model minus baseline on the same pairs, with 95% paired-bootstrap intervals (pairs
+    resampled with replacement, the same resample for both methods; percentile interval) for
+    precision and the AUC at 3 px (homographies) or 10 degrees (poses), each estimator. Sets with
+    fewer than 10 pairs are left out. P(>0) is the share of resamples where the model is ahead."""
+    rng = np.random.default_rng(seed)
+    lines = ["| set | model | baseline | pairs | precision | AUC RANSAC | AUC USAC-MAGSAC |",
+             "|---|---|---|---|---|---|---|"]
+    models = {**{k: v for k, v in res.items() if v["scored"]}, **swept}
+    for (s, b), rb in res.items():
+        if rb["scored"] or len(rb["rows"]) < 10:
+            continue
+        n = len(rb["rows"])
+        idx = rng.integers(0, n, (resamples, n))
+        th = [3] if rb["kind"] == "H" else [10]
+        for (s2, m), rm in models.items():
+            if s2 != s:
+                continue
+            cells = []
+            for key in ["precision", *[k for k, _ in ESTIMATORS]]:
+                a = np.array([x[key] for x in rm["rows"]], np.float64)
+                c = np.array([x[key] for x in rb["rows"]], np.float64)
+                if key == "precision":
+                    est = a.mean() - c.mean()
+                    boot = a[idx].mean(1) - c[idx].mean(1)
+                else:
+                    est = auc(a, th)[0] - auc(c, th)[0]
+                    boot = np.array([auc(a[r], th)[0] - auc(c[r], th)[0] for r in idx])
+                lo, hi = np.percentile(boot, [2.5, 97.5])
+                cells.append(f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] "
+                             f"P(>0) {np.mean(boot > 0):.2f}")
+            lines.append(f"| {s} | {m} | {b} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -364,6 +412,11 @@ def main() -> None:
     if swept:
         table += ("\n\nThe models at other match thresholds (same forward pass; the table above "
                   f"is at {args.threshold:g}):\n\n" + summarise(swept))
+    deltas = paired_deltas(res, swept)
+    if deltas.count("\n") > 1:
+        table += ("\n\nModel minus baseline on the same pairs (percentage points), 95% paired "
+                  "bootstrap interval over pairs (2000 resamples), AUC at 3 px (homographies) or "
+                  "10 deg (poses):\n\n" + deltas)
     header = (f"# Matching evaluation\n\n{args.n} RootSIFT keypoints per image; BCAS ratio "
               f"{args.ratio:.4f}; match threshold {args.threshold}. weights: "
               f"{', '.join(args.weights) or 'none'}\n\n")
