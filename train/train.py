@@ -198,6 +198,23 @@ def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int) -> dict:
             "val_matches": pred / max(1, len(pairs))}
 
 
+def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
+    """NN + ratio test on the validation pairs, counted as ``validate`` counts the model (both
+    directions, predictions on ignored points left out): the baseline the model has to beat on
+    the training distribution, logged once so selection never needs the held-out sets."""
+    c = p = g = 0
+    for pair in pairs:
+        for a, b, gt in [("desc0", "desc1", "gt_matches0"), ("desc1", "desc0", "gt_matches1")]:
+            d0, d1 = pair[a].astype(np.float32), pair[b].astype(np.float32)
+            dist = np.sqrt(np.maximum(2 - 2 * d0 @ d1.T, 0))
+            two = np.sort(np.partition(dist, 1, axis=1)[:, :2], axis=1)
+            pred = np.where(two[:, 0] < ratio * two[:, 1], dist.argmin(1), -1)
+            cc, pp, gg = match_counts(torch.from_numpy(pred), torch.from_numpy(
+                pair[gt].astype(np.int64)))
+            c, p, g = c + cc, p + pp, g + gg
+    return {"val_ratio_precision": c / max(1, p), "val_ratio_recall": c / max(1, g)}
+
+
 def export_snapshot(path: str, model, name: str, train_steps: int) -> None:
     """f16 safetensors of the current weights, versioned by the total training steps."""
     save_model(model, path, f16=True, name=name, version=f"step{train_steps}",
@@ -319,6 +336,10 @@ def main() -> None:
                default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
+    baseline = ratio_test_val(val_pairs)
+    with open(os.path.join(args.out, "val_baseline.json"), "w") as f:
+        json.dump(baseline, f)
+    print(" ".join(f"{kk}={v:.4f}" for kk, v in baseline.items()), flush=True)
     bn_frozen = 0 <= args.freeze_bn_at <= step
     if args.init_from is not None and step == 0:
         # the starting point's validation: best.safetensors is written only when a later
