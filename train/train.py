@@ -13,6 +13,7 @@ schedule is a function of the step and every pair is a pure function of its inde
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -221,10 +222,36 @@ def export_snapshot(path: str, model, name: str, train_steps: int) -> None:
                extra={"train_steps": str(train_steps)})
 
 
-def save_checkpoint(path, model, opt, step, cfg, rng, log, args):
+class WeightEMA:
+    """Exponential moving average of the floating-point state (parameters and BatchNorm
+    statistics): ema <- decay * ema + (1 - decay) * current after every optimizer step, starting
+    from the weights training starts (or resumes without an average) from. Batch-1/2 Adam wanders
+    around the basin it is in; the average of its recent iterates sits nearer the floor
+    (train/README.md: a plain average of two snapshots beat both on validation)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()
+                      if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        for k, v in model.state_dict().items():
+            if k in self.state:
+                self.state[k].mul_(self.decay).add_(v.detach(), alpha=1 - self.decay)
+
+    def copy_of(self, model: torch.nn.Module) -> torch.nn.Module:
+        """A copy of ``model`` holding the averaged weights."""
+        m = copy.deepcopy(model)
+        m.load_state_dict({**model.state_dict(), **self.state})
+        return m
+
+
+def save_checkpoint(path, model, opt, step, cfg, rng, log, args, ema=None):
     ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
           "config": dataclasses.asdict(cfg), "rng_numpy": rng.bit_generator.state,
-          "rng_torch": torch.get_rng_state(), "log": log, "args": vars(args)}
+          "rng_torch": torch.get_rng_state(), "log": log, "args": vars(args),
+          "ema": None if ema is None else ema.state}
     tmp = path + ".tmp"
     torch.save(ck, tmp)
     os.replace(tmp, path)
@@ -271,6 +298,9 @@ def main() -> None:
     ap.add_argument("--val-pairs", type=int, default=32)
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                    help="also keep an exponential moving average of the weights (e.g. 0.999): "
+                    "validated beside the raw weights, OUT/ema.safetensors, OUT/best_ema.safetensors")
     args = ap.parse_args()
     global DEVICE
     DEVICE = torch.device(args.device)
@@ -304,7 +334,7 @@ def main() -> None:
     model.to(DEVICE)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     rng = np.random.default_rng([args.seed, 987654321])
-    step, log = 0, []
+    step, log, ck = 0, [], None
     if args.resume and os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         assert Config(**ck["config"]) == cfg, "checkpoint config differs from --config"
@@ -322,6 +352,11 @@ def main() -> None:
     else:
         open(log_path, "w").close()
 
+    ema = None
+    if args.ema > 0:
+        ema = WeightEMA(model, args.ema)
+        if ck is not None and ck.get("ema") is not None:
+            ema.state = {kk: v.to(DEVICE) for kk, v in ck["ema"].items()}
     photos = D.train_photos()
     pool = Pool(args, photos)
     val_cache = f"{args.cache}_val"
@@ -334,6 +369,9 @@ def main() -> None:
     best_path = os.path.join(args.out, "best.safetensors")
     best = max([r["val_precision"] * r["val_recall"] for r in log if "val_precision" in r],
                default=-1.0)
+    best_ema_path = os.path.join(args.out, "best_ema.safetensors")
+    best_ema = max([r["ema_val_precision"] * r["ema_val_recall"] for r in log
+                    if "ema_val_precision" in r], default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
     baseline = ratio_test_val(val_pairs)
@@ -347,6 +385,7 @@ def main() -> None:
         row = {"step": 0, "init_from": args.init_from, "base_steps": base_steps,
                **validate(model, val_pairs, k, args.sinkhorn_iters), "time": time.time()}
         best = row["val_precision"] * row["val_recall"]
+        best_ema = max(best_ema, best)  # the average starts at these weights
         log.append(row)
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -380,6 +419,8 @@ def main() -> None:
         if torch.isfinite(loss):
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update(model)
         else:
             acc["skipped"] += 1
         train_time += time.time() - t0
@@ -412,6 +453,14 @@ def main() -> None:
                 if score > best:
                     best = score
                     export_snapshot(best_path, model, args.name, base_steps + step)
+                if ema is not None:
+                    averaged = ema.copy_of(model)
+                    row.update({f"ema_{kk}": v for kk, v in
+                                validate(averaged, val_pairs, k, args.sinkhorn_iters).items()})
+                    score = row["ema_val_precision"] * row["ema_val_recall"]
+                    if score > best_ema:
+                        best_ema = score
+                        export_snapshot(best_ema_path, averaged, args.name, base_steps + step)
             log.append(row)
             with open(log_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -421,8 +470,11 @@ def main() -> None:
             t_window = time.time()
         if (step % args.log_every == 0 and time.time() - t_last_ckpt > args.ckpt_minutes * 60) \
                 or step == args.steps:
-            save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args)
+            save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args, ema)
             export_snapshot(args.export, model, args.name, base_steps + step)
+            if ema is not None:
+                export_snapshot(os.path.join(args.out, "ema.safetensors"), ema.copy_of(model),
+                                args.name, base_steps + step)
             t_last_ckpt = time.time()
             bar.write(f"checkpoint step {step}; model {train_time:.0f}s, data "
                       f"{pool.gen_time:.0f}s for {pool.gen_pairs} pairs")
