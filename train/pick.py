@@ -19,6 +19,7 @@ candidate as an f16 safetensors file (``export.save_model``).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import sys
@@ -27,6 +28,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import data as D  # noqa: E402
+import model as M  # noqa: E402
 import train as T  # noqa: E402
 from eval import load_any  # noqa: E402
 from export import save_model  # noqa: E402
@@ -59,6 +61,65 @@ def val_pairs(cache: str, seed: int, count: int, n: int) -> list[dict]:
     return out[:count]
 
 
+@torch.no_grad()
+def sweep_counts(model: MaKeGNN, pairs: list[dict], k: int, thresholds: list[float]) -> dict:
+    """Precision, recall and matches per pair at each match threshold from one forward pass per
+    pair (a match passes t iff its score > t; the mutual check does not depend on t), counted as
+    ``train.validate`` counts (its numbers at 0.2 are these at 0.2)."""
+    model.eval()
+    acc = {t: [0, 0, 0, 0] for t in thresholds}
+    for pair in pairs:
+        b = T.to_batch([pair])
+        out = model(b, k=k, sinkhorn_iters=100, threshold=0.0)
+        for t in thresholds:
+            for m, sc, gt in [("matches0", "mscores0", "gt_matches0"),
+                              ("matches1", "mscores1", "gt_matches1")]:
+                pred = torch.where(out[sc] > t, out[m], -1)
+                c, p, g = T.match_counts(pred, b[gt])
+                acc[t][0] += c
+                acc[t][1] += p
+                acc[t][2] += g
+            acc[t][3] += int((torch.where(out["mscores0"] > t, out["matches0"], -1) >= 0).sum())
+    return {t: {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
+                "val_matches": n / max(1, len(pairs))} for t, (c, p, g, n) in acc.items()}
+
+
+@torch.no_grad()
+def projected(model: MaKeGNN, pairs: list[dict], k: int) -> list[tuple]:
+    """Per pair: the final projections (mA, mB) and the GT, from one forward pass: everything the
+    optimal-matching stage needs, so the dustbin score can be varied without the network."""
+    model.eval()
+    out, cap = [], []
+    hook = model.final_proj.register_forward_hook(lambda _m, _i, o: cap.append(o))
+    try:
+        for pair in pairs:
+            b = T.to_batch([pair])
+            cap.clear()
+            model(b, k=k, sinkhorn_iters=1)
+            out.append((cap[0], cap[1], b["gt_matches0"], b["gt_matches1"]))
+    finally:
+        hook.remove()
+    return out
+
+
+@torch.no_grad()
+def dustbin_counts(proj: list[tuple], z: float, threshold: float = 0.2) -> dict:
+    """Validation counts (as ``train.validate``) with the dustbin score set to z."""
+    c = p = g = n = 0
+    for md0, md1, gt0, gt1 in proj:
+        b, m, nn = md0.shape[0], md0.shape[1], md1.shape[1]
+        sc = torch.einsum("bmd,bnd->bmn", md0, md1) / math.sqrt(md0.shape[-1])
+        zt = sc.new_tensor([z])
+        full = torch.cat([torch.cat([sc, zt.expand(b, m, 1)], 2), zt.expand(b, 1, nn + 1)], 1)
+        res = M.extract_matches(M.log_sinkhorn(full, 100), threshold)
+        for pm, gm in [(res["matches0"], gt0), (res["matches1"], gt1)]:
+            cc, pp, gg = T.match_counts(pm, gm)
+            c, p, g = c + cc, p + pp, g + gg
+        n += int((res["matches0"] >= 0).sum())
+    return {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
+            "val_matches": n / max(1, len(proj))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("candidates", nargs="+", help="LABEL=PATH or LABEL=blend(A,B,W)")
@@ -67,6 +128,12 @@ def main() -> None:
     ap.add_argument("--val-pairs", type=int, default=128)
     ap.add_argument("--n", type=int, default=512)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sweep", default="0.2", help="match thresholds to score at (one forward "
+                    "pass per pair), e.g. 0.1,0.15,0.2,0.25,0.3,0.4; 0.2 is the service default")
+    ap.add_argument("--dustbin", default=None, metavar="Z,Z,...",
+                    help="also score each candidate with its dustbin score set to each value (the "
+                    "network's output does not depend on it: one forward pass, then Sinkhorn per "
+                    "value); the pick rule below chooses one, which --write uses")
     ap.add_argument("--write", default=None, metavar="LABEL=OUT")
     ap.add_argument("--name", default="makegnn-rootsift")
     ap.add_argument("--version", default=None, help="version metadata of --write")
@@ -82,20 +149,43 @@ def main() -> None:
     print("| candidate | precision | recall | P x R | matches/pair | dominates ratio test |")
     print("|---|---|---|---|---|---|")
     print(f"| NN + ratio 0.8 | {bp:.3f} | {br:.3f} | {bp * br:.3f} | - | - |")
-    models = {}
+    models, fitted = {}, {}
     for c in args.candidates:
         label, spec = c.split("=", 1)
         model = load_candidate(spec)
         models[label] = model
-        r = T.validate(model, pairs, k, 100)
-        p, rc = r["val_precision"], r["val_recall"]
-        print(f"| {label} | {p:.3f} | {rc:.3f} | {p * rc:.3f} | {r['val_matches']:.0f} | "
-              f"{'yes' if p > bp and rc > br else 'no'} |", flush=True)
+        thresholds = [float(x) for x in args.sweep.split(",")]
+        for t, r in sweep_counts(model, pairs, k, thresholds).items():
+            p, rc = r["val_precision"], r["val_recall"]
+            name = label if thresholds == [0.2] else f"{label} @ {t:g}"
+            print(f"| {name} | {p:.3f} | {rc:.3f} | {p * rc:.3f} | {r['val_matches']:.0f} | "
+                  f"{'yes' if p > bp and rc > br else 'no'} |", flush=True)
+        if args.dustbin:
+            proj = projected(model, pairs, k)
+            rows = []
+            for z in [float(x) for x in args.dustbin.split(",")]:
+                r = dustbin_counts(proj, z)
+                p, rc = r["val_precision"], r["val_recall"]
+                rows.append((p > bp and rc > br, p * rc, z))
+                print(f"| {label}, dustbin {z:g} | {p:.3f} | {rc:.3f} | {p * rc:.3f} | "
+                      f"{r['val_matches']:.0f} | {'yes' if rows[-1][0] else 'no'} |", flush=True)
+            # pick: the highest P x R among the values that dominate the ratio test, else overall
+            dom, _, z = max(rows)
+            fitted[label] = z
+            print(f"| {label}: picked dustbin {z:g} ({'dominates' if dom else 'does not dominate'}"
+                  f" the ratio test; learned {float(model.bin_score.detach()):.4f}) | | | | | |", flush=True)
     if args.write:
         label, out = args.write.split("=", 1)
+        extra = {}
+        if label in fitted:
+            extra["dustbin_fitted_on"] = f"{len(pairs)} validation pairs, seed {args.val_seed}"
+            extra["dustbin_learned"] = f"{float(models[label].bin_score.detach()):.6f}"
+            with torch.no_grad():
+                models[label].bin_score.fill_(fitted[label])
         save_model(models[label], out, f16=True, name=args.name,
                    version=args.version or label,
-                   extra={"selected_by": "train/pick.py", **dict(m.split("=", 1) for m in args.meta)})
+                   extra={"selected_by": "train/pick.py", **extra,
+                          **dict(m.split("=", 1) for m in args.meta)})
         print(f"wrote {out}")
 
 
