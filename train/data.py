@@ -47,6 +47,28 @@ SKIMAGE_PHOTOS = ["astronaut.png", "brick.png", "camera.png", "chelsea.png", "co
                   "coins.png", "grass.png", "gravel.png", "moon.png", "page.png", "rocket.jpg",
                   "text.png"]
 
+# Photo set "v2" adds real photographs from Debian desktop-background packages (bookworm), fetched
+# and downscaled into PHOTO_DIR by `data.py photos` (apt-get download + dpkg-deb -x; nothing is
+# installed). Abstract, rendered and drawn backgrounds in those packages are left out by this list.
+DEBIAN_PHOTOS = {
+    "mate-backgrounds": [f"usr/share/backgrounds/mate/nature/{f}.jpg" for f in [
+        "Aqua", "Blinds", "Dune", "FreshFlower", "Garden", "GreenMeadow", "LadyBird",
+        "RainDrops", "Storm", "TwoWings", "Wood", "YellowFlower"]],
+    "gnome-backgrounds": ["usr/share/backgrounds/gnome/wood-l.webp"],
+    "lomiri-wallpapers-16.04": [f"usr/share/backgrounds/{f}.jpg" for f in [
+        "Dragonfly_by_Bolly", "Picture_0B_by_freespace", "Picture_1A_by_freespace",
+        "Wine_by_Jakkub_Mede", "aitzgorri_by_Aitzol_Berasategi", "friends_by_Aitzol_Berasategi",
+        "life_by_Aitzol_Berasategi", "picosdeeuropa_by_Aitzol_Berasategi",
+        "seeding_by_Clements_Engelhardt", "sunset_by_Aitzol_Berasategi"]],
+    "lomiri-wallpapers-20.04": ["usr/share/backgrounds/Kleiber_by_Lukas_Baubkus.jpg"],
+    "plasma-workspace-wallpapers": [f"usr/share/wallpapers/{f}/contents/images/2560x1600.jpg"
+                                    for f in ["BytheWater", "ColorfulCups", "EveningGlow",
+                                              "FallenLeaf", "Grey", "OneStandsOut", "Path"]],
+}
+PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", "/work/.cache/photos")
+PHOTO_SETS = ("v1", "v2")
+PHOTO_MAX_SIDE = 1600  # fetched photos are downscaled (INTER_AREA) so that the long side <= this
+
 WIDTH, HEIGHT = 640, 480
 SHARD = 16
 MATCH_PX = 3.0
@@ -59,7 +81,62 @@ def skimage_dir() -> str:
     return os.path.join(os.path.dirname(skimage.__file__), "data")
 
 
-def train_photos(root: str = DATA_ROOT) -> list[str]:
+def debian_photo_name(pkg: str, member: str) -> str:
+    """File name of a fetched Debian photo in PHOTO_DIR: package + the distinguishing path part."""
+    parts = member.split("/")
+    stem = parts[-4] if parts[-2] == "images" else os.path.splitext(parts[-1])[0]
+    return f"{pkg}__{stem}.png"
+
+
+def debian_photos(photo_dir: str = PHOTO_DIR) -> list[str]:
+    files = [os.path.join(photo_dir, debian_photo_name(pkg, m))
+             for pkg, members in DEBIAN_PHOTOS.items() for m in members]
+    missing = [f for f in files if not os.path.exists(f)]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} photos of set v2 missing (first: {missing[0]}): "
+                                f"run `python train/data.py photos --out {photo_dir}`")
+    return files
+
+
+def fetch_debian_photos(out: str) -> None:
+    """apt-get download each package of DEBIAN_PHOTOS, unpack it in a temporary directory, write
+    the listed photos downscaled to PHOTO_MAX_SIDE as PNG into out, with a manifest."""
+    import hashlib
+    import subprocess
+    import tempfile
+
+    os.makedirs(out, exist_ok=True)
+    manifest = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for pkg, members in DEBIAN_PHOTOS.items():
+            subprocess.run(["apt-get", "download", pkg], cwd=tmp, check=True,
+                           stdout=subprocess.DEVNULL)
+            deb = next(f for f in os.listdir(tmp) if f.startswith(pkg + "_") and f.endswith(".deb"))
+            root = os.path.join(tmp, pkg)
+            subprocess.run(["dpkg-deb", "-x", os.path.join(tmp, deb), root], check=True)
+            for m in members:
+                im = cv2.imread(os.path.join(root, m), cv2.IMREAD_COLOR)
+                if im is None:
+                    raise FileNotFoundError(f"{m} in {deb}")
+                f = max(im.shape[:2]) / PHOTO_MAX_SIDE
+                if f > 1:
+                    im = cv2.resize(im, (round(im.shape[1] / f), round(im.shape[0] / f)),
+                                    interpolation=cv2.INTER_AREA)
+                dst = os.path.join(out, debian_photo_name(pkg, m))
+                cv2.imwrite(dst, im)
+                with open(dst, "rb") as fh:
+                    digest = hashlib.sha256(fh.read()).hexdigest()
+                manifest.append(f"{digest}  {os.path.basename(dst)}  {deb}:{m}")
+            os.remove(os.path.join(tmp, deb))
+    with open(os.path.join(out, "MANIFEST"), "w") as fh:
+        fh.write("\n".join(manifest) + "\n")
+    print(f"{len(manifest)} photos in {out}")
+
+
+def train_photos(root: str = DATA_ROOT, photo_set: str = "v1") -> list[str]:
+    """v1: shared/data/train (minus HOLDOUT) + scikit-image photos (39); v2: v1 + DEBIAN_PHOTOS."""
+    if photo_set not in PHOTO_SETS:
+        raise ValueError(f"photo set {photo_set!r} is not one of {PHOTO_SETS}")
     files = []
     for d in TRAIN_DIRS:
         for f in sorted(glob.glob(os.path.join(root, "train", d, "*"))):
@@ -69,6 +146,8 @@ def train_photos(root: str = DATA_ROOT) -> list[str]:
             if os.path.splitext(f)[1].lower() in (".jpg", ".jpeg", ".png"):
                 files.append(f)
     files += [os.path.join(skimage_dir(), f) for f in SKIMAGE_PHOTOS]
+    if photo_set == "v2":
+        files += debian_photos()
     assert not any("/dev/" in f for f in files)
     return files
 
@@ -354,12 +433,18 @@ def main() -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--shards", default="0:8")
     g.add_argument("--jobs", type=int, default=1, help="processes, one shard each at a time")
+    g.add_argument("--photos", choices=PHOTO_SETS, default="v1", help="training photo set")
+    f = sub.add_parser("photos", help="fetch the Debian photos of set v2 (apt-get download)")
+    f.add_argument("--out", default=PHOTO_DIR)
     v = sub.add_parser("show", help="draw a few pairs with GT matches to a PNG")
     v.add_argument("--out", default="/tmp/pairs.png")
     v.add_argument("--n", type=int, default=512)
     v.add_argument("--count", type=int, default=4)
     args = ap.parse_args()
-    photos = train_photos()
+    if args.cmd == "photos":
+        fetch_debian_photos(args.out)
+        return
+    photos = train_photos(photo_set=getattr(args, "photos", "v1"))
     if args.cmd == "gen":
         a, b = (int(x) for x in args.shards.split(":"))
         t = time.time()

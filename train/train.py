@@ -280,8 +280,13 @@ def main() -> None:
     ap.add_argument("--lr-min-ratio", type=float, default=0.1)
     ap.add_argument("--sinkhorn-iters", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and sampler seed")
+    ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v1",
+                    help="training photo set (data.py): v2 adds the Debian photos")
+    ap.add_argument("--val-seed", type=int, default=None,
+                    help="data seed of the validation pairs (default seed + 1000003); they are "
+                    "always made from photo set v1, so validations of runs on either set compare")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "/work/.cache/pairs/n{n}_s{seed})")
+                    "/work/.cache/pairs/n{n}_s{seed}, with _p2 for photo set v2)")
     ap.add_argument("--init-shards", type=int, default=8)
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
     ap.add_argument("--log-every", type=int, default=25)
@@ -306,7 +311,8 @@ def main() -> None:
     DEVICE = torch.device(args.device)
     torch.set_num_threads(args.threads)
     if args.cache is None:
-        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}"
+        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}" + (
+            "_p2" if args.photos == "v2" else "")
     if args.export is None:
         args.export = os.path.join(args.out, "latest.safetensors")
     k = args.k if args.k is not None else max(1, round(args.n * 128 / 1000))
@@ -357,13 +363,15 @@ def main() -> None:
         ema = WeightEMA(model, args.ema)
         if ck is not None and ck.get("ema") is not None:
             ema.state = {kk: v.to(DEVICE) for kk, v in ck["ema"].items()}
-    photos = D.train_photos()
+    photos = D.train_photos(photo_set=args.photos)
     pool = Pool(args, photos)
-    val_cache = f"{args.cache}_val"
-    val_seed = args.seed + 1_000_003  # other pairs of the training photos
+    # other pairs of the training photos (set v1)
+    val_seed = args.seed + 1_000_003 if args.val_seed is None else args.val_seed
+    val_cache = f"/work/.cache/pairs/n{args.n}_s{val_seed - 1_000_003}_val"
+    val_photos = D.train_photos(photo_set="v1")
     val_pairs: list[dict] = []
     for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(val_cache, s, val_seed, args.n, photos)
+        sh = D.load_shard(val_cache, s, val_seed, args.n, val_photos)
         val_pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
     val_pairs = val_pairs[: args.val_pairs]
     best_path = os.path.join(args.out, "best.safetensors")
