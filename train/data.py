@@ -382,6 +382,15 @@ ARRAY_KEYS = ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "gt_matc
               "gt_matches1", "H"]
 
 
+VAL_SEED_OFFSET = 1_000_003  # train.py --seed S validates on pairs of data seed S + this
+
+
+def val_cache(n: int, val_seed: int) -> str:
+    """Shard dir of validation pairs (photo set v1), named after the training seed they belong
+    to: seed 1's (val seed 1000004) at n = 512 are /work/.cache/pairs/n512_s1_val."""
+    return f"/work/.cache/pairs/n{n}_s{val_seed - VAL_SEED_OFFSET}_val"
+
+
 def shard_path(cache: str, s: int) -> str:
     return os.path.join(cache, f"shard_{s:05d}.npz")
 

@@ -80,24 +80,31 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float) -> Matcher:
     return Matcher(match, scored=True)
 
 
+def nn_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None,
+             mutual: bool) -> np.ndarray:
+    """Nearest neighbour of each row of desc0 in desc1 (unit RootSIFT rows, len(desc1) >= 2),
+    kept if it passes the ratio test and / or is mutual; -1 otherwise."""
+    sim = desc0 @ desc1.T  # unit vectors: dist^2 = 2 - 2 sim
+    dist = np.sqrt(np.maximum(2 - 2 * sim, 0))
+    part = np.argpartition(dist, 1, axis=1)[:, :2]
+    d2 = np.take_along_axis(dist, part, 1)
+    o = np.argsort(d2, 1)
+    nn = np.take_along_axis(part, o[:, :1], 1)[:, 0]
+    d_sorted = np.take_along_axis(d2, o, 1)
+    ok = np.ones(len(nn), bool)
+    if ratio is not None:
+        ok &= d_sorted[:, 0] < ratio * d_sorted[:, 1]
+    if mutual:
+        nn1 = dist.argmin(0)
+        ok &= nn1[nn] == np.arange(len(nn))
+    return np.where(ok, nn, -1)
+
+
 def nn_matcher(ratio: float | None, mutual: bool) -> Matcher:
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) < 2:
             return np.full(len(f0["kpts"]), -1), None
-        sim = f0["desc"] @ f1["desc"].T  # unit vectors: dist^2 = 2 - 2 sim
-        dist = np.sqrt(np.maximum(2 - 2 * sim, 0))
-        part = np.argpartition(dist, 1, axis=1)[:, :2]
-        d2 = np.take_along_axis(dist, part, 1)
-        o = np.argsort(d2, 1)
-        nn = np.take_along_axis(part, o[:, :1], 1)[:, 0]
-        d_sorted = np.take_along_axis(d2, o, 1)
-        ok = np.ones(len(nn), bool)
-        if ratio is not None:
-            ok &= d_sorted[:, 0] < ratio * d_sorted[:, 1]
-        if mutual:
-            nn1 = dist.argmin(0)
-            ok &= nn1[nn] == np.arange(len(nn))
-        return np.where(ok, nn, -1), None
+        return nn_match(f0["desc"], f1["desc"], ratio, mutual), None
     return Matcher(match, scored=False)
 
 

@@ -376,15 +376,8 @@ class MaKeGNN(nn.Module):
             f0, f1 = mkaca(f0, f1, g0, g1, i0, i1)
             if keep:
                 out["feats"].append((f0, f1))
-        md0 = self.final_proj(f0)
-        md1 = self.final_proj(f1)
-        dim = md0.shape[-1]
-        s = torch.einsum("bmd,bnd->bmn", md0, md1) / math.sqrt(dim)
-        z = torch.cat([
-            torch.cat([s, self.bin_score.expand(b, m, 1)], dim=2),
-            self.bin_score.expand(b, 1, n + 1),
-        ], dim=1)
-        log_p = log_sinkhorn(z, sinkhorn_iters)
+        log_p = optimal_matching(self.final_proj(f0), self.final_proj(f1), self.bin_score,
+                                 sinkhorn_iters)
         out["log_p"] = log_p
         out.update(extract_matches(log_p, threshold))
         if out["gammas"]:
@@ -395,6 +388,20 @@ class MaKeGNN(nn.Module):
             out["gamma0"] = 1 - log_p[:, :-1, -1].exp()
             out["gamma1"] = 1 - log_p[:, -1, :-1].exp()
         return out
+
+
+def optimal_matching(md0: torch.Tensor, md1: torch.Tensor, bin_score: torch.Tensor,
+                     iters: int) -> torch.Tensor:
+    """Log assignment (B, M+1, N+1) of the final projections (B, M, D), (B, N, D): scores
+    <md0, md1> / sqrt(D), augmented with the dustbin score (shape (1,)) as last row and column,
+    then log-domain Sinkhorn."""
+    b, m, n = md0.shape[0], md0.shape[1], md1.shape[1]
+    s = torch.einsum("bmd,bnd->bmn", md0, md1) / math.sqrt(md0.shape[-1])
+    z = torch.cat([
+        torch.cat([s, bin_score.expand(b, m, 1)], dim=2),
+        bin_score.expand(b, 1, n + 1),
+    ], dim=1)
+    return log_sinkhorn(z, iters)
 
 
 def extract_matches(log_p: torch.Tensor, threshold: float) -> dict:

@@ -1,16 +1,16 @@
 """Score candidate weights on validation pairs of the training photos against the NN + ratio test,
 so the weights to ship are picked without the held-out sets.
 
-    python train/pick.py --val-pairs 128 \
-        step3000=weights/makegnn_rootsift.safetensors \
-        ema=/work/.cache/runs/v4_ema/best_ema.safetensors \
-        "mix=blend(weights/makegnn_rootsift.safetensors,/work/.cache/runs/v3_a/latest.safetensors,0.3)"
+    python train/pick.py --val-pairs 128 --sweep 0.2,0.3 --dustbin 1.25,2,2.5 \
+        shipped=weights/makegnn_rootsift.safetensors \
+        ema2000=train/snapshots/session5_ema_step2000.safetensors \
+        "mix=blend(weights/makegnn_rootsift.safetensors,train/snapshots/session5_ema_step2000.safetensors,0.5)"
 
 A candidate is LABEL=PATH (safetensors or training checkpoint) or LABEL=blend(A,B,W): the weights
 (1 - W) * A + W * B, element-wise over every floating-point tensor (A and B must be the same
-configuration, e.g. two snapshots of one run or a continuation and its start). Pairs: shards of
-``--cache`` made with ``--val-seed`` (the validation pairs of ``train.py --seed 1``: its
-``OUT/..._val`` cache, generated here when missing), counted exactly as ``train.py`` validates
+configuration, e.g. two snapshots of one run or a continuation and its start). Pairs: shards made with
+``--val-seed`` (default: the validation pairs of ``train.py --seed 1``) in ``--cache`` (default:
+``data.val_cache(n, val_seed)``, the directory ``train.py`` uses; generated here when missing), counted exactly as ``train.py`` validates
 (eval mode, both directions, predictions on ignored points left out). A candidate "dominates" the
 ratio test when both its precision and its recall are higher. ``--write LABEL=OUT`` exports one
 candidate as an f16 safetensors file (``export.save_model``).
@@ -19,7 +19,6 @@ candidate as an f16 safetensors file (``export.save_model``).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import sys
@@ -107,11 +106,8 @@ def dustbin_counts(proj: list[tuple], z: float, threshold: float = 0.2) -> dict:
     """Validation counts (as ``train.validate``) with the dustbin score set to z."""
     c = p = g = n = 0
     for md0, md1, gt0, gt1 in proj:
-        b, m, nn = md0.shape[0], md0.shape[1], md1.shape[1]
-        sc = torch.einsum("bmd,bnd->bmn", md0, md1) / math.sqrt(md0.shape[-1])
-        zt = sc.new_tensor([z])
-        full = torch.cat([torch.cat([sc, zt.expand(b, m, 1)], 2), zt.expand(b, 1, nn + 1)], 1)
-        res = M.extract_matches(M.log_sinkhorn(full, 100), threshold)
+        log_p = M.optimal_matching(md0, md1, md0.new_tensor([z]), 100)
+        res = M.extract_matches(log_p, threshold)
         for pm, gm in [(res["matches0"], gt0), (res["matches1"], gt1)]:
             cc, pp, gg = T.match_counts(pm, gm)
             c, p, g = c + cc, p + pp, g + gg
@@ -123,8 +119,9 @@ def dustbin_counts(proj: list[tuple], z: float, threshold: float = 0.2) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("candidates", nargs="+", help="LABEL=PATH or LABEL=blend(A,B,W)")
-    ap.add_argument("--cache", default="/work/.cache/pairs/n512_s1_val")
-    ap.add_argument("--val-seed", type=int, default=1 + 1_000_003)
+    ap.add_argument("--cache", default=None, help="validation shard dir (default: train.py's "
+                    "for --n and --val-seed, data.val_cache)")
+    ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET)
     ap.add_argument("--val-pairs", type=int, default=128)
     ap.add_argument("--n", type=int, default=512)
     ap.add_argument("--threads", type=int, default=1)
@@ -141,6 +138,8 @@ def main() -> None:
                     help="further metadata of --write (e.g. train_steps=5000), repeatable")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.cache is None:
+        args.cache = D.val_cache(args.n, args.val_seed)
     pairs = val_pairs(args.cache, args.val_seed, args.val_pairs, args.n)
     k = max(1, round(args.n * 128 / 1000))
     base = T.ratio_test_val(pairs)

@@ -32,6 +32,7 @@ import cv2  # noqa: E402
 cv2.setNumThreads(1)
 
 import data as D  # noqa: E402
+from eval import nn_match  # noqa: E402
 from export import save_model  # noqa: E402
 from model import Config, MaKeGNN  # noqa: E402
 
@@ -206,10 +207,7 @@ def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
     c = p = g = 0
     for pair in pairs:
         for a, b, gt in [("desc0", "desc1", "gt_matches0"), ("desc1", "desc0", "gt_matches1")]:
-            d0, d1 = pair[a].astype(np.float32), pair[b].astype(np.float32)
-            dist = np.sqrt(np.maximum(2 - 2 * d0 @ d1.T, 0))
-            two = np.sort(np.partition(dist, 1, axis=1)[:, :2], axis=1)
-            pred = np.where(two[:, 0] < ratio * two[:, 1], dist.argmin(1), -1)
+            pred = nn_match(pair[a].astype(np.float32), pair[b].astype(np.float32), ratio, False)
             cc, pp, gg = match_counts(torch.from_numpy(pred), torch.from_numpy(
                 pair[gt].astype(np.int64)))
             c, p, g = c + cc, p + pp, g + gg
@@ -366,8 +364,8 @@ def main() -> None:
     photos = D.train_photos(photo_set=args.photos)
     pool = Pool(args, photos)
     # other pairs of the training photos (set v1)
-    val_seed = args.seed + 1_000_003 if args.val_seed is None else args.val_seed
-    val_cache = f"/work/.cache/pairs/n{args.n}_s{val_seed - 1_000_003}_val"
+    val_seed = args.seed + D.VAL_SEED_OFFSET if args.val_seed is None else args.val_seed
+    val_cache = D.val_cache(args.n, val_seed)
     val_photos = D.train_photos(photo_set="v1")
     val_pairs: list[dict] = []
     for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
