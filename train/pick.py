@@ -61,29 +61,6 @@ def val_pairs(cache: str, seed: int, count: int, n: int) -> list[dict]:
 
 
 @torch.no_grad()
-def sweep_counts(model: MaKeGNN, pairs: list[dict], k: int, thresholds: list[float]) -> dict:
-    """Precision, recall and matches per pair at each match threshold from one forward pass per
-    pair (a match passes t iff its score > t; the mutual check does not depend on t), counted as
-    ``train.validate`` counts (its numbers at 0.2 are these at 0.2)."""
-    model.eval()
-    acc = {t: [0, 0, 0, 0] for t in thresholds}
-    for pair in pairs:
-        b = T.to_batch([pair])
-        out = model(b, k=k, sinkhorn_iters=100, threshold=0.0)
-        for t in thresholds:
-            for m, sc, gt in [("matches0", "mscores0", "gt_matches0"),
-                              ("matches1", "mscores1", "gt_matches1")]:
-                pred = torch.where(out[sc] > t, out[m], -1)
-                c, p, g = T.match_counts(pred, b[gt])
-                acc[t][0] += c
-                acc[t][1] += p
-                acc[t][2] += g
-            acc[t][3] += int((torch.where(out["mscores0"] > t, out["matches0"], -1) >= 0).sum())
-    return {t: {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
-                "val_matches": n / max(1, len(pairs))} for t, (c, p, g, n) in acc.items()}
-
-
-@torch.no_grad()
 def projected(model: MaKeGNN, pairs: list[dict], k: int) -> list[tuple]:
     """Per pair: the final projections (mA, mB) and the GT, from one forward pass: everything the
     optimal-matching stage needs, so the dustbin score can be varied without the network."""
@@ -154,7 +131,7 @@ def main() -> None:
         model = load_candidate(spec)
         models[label] = model
         thresholds = [float(x) for x in args.sweep.split(",")]
-        for t, r in sweep_counts(model, pairs, k, thresholds).items():
+        for t, r in T.validate_sweep(model, pairs, k, 100, thresholds).items():
             p, rc = r["val_precision"], r["val_recall"]
             name = label if thresholds == [0.2] else f"{label} @ {t:g}"
             print(f"| {name} | {p:.3f} | {rc:.3f} | {p * rc:.3f} | {r['val_matches']:.0f} | "

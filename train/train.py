@@ -179,25 +179,40 @@ def estimate_bn_stats(model, pool: Pool, count: int, k: int, sinkhorn_iters: int
 
 
 @torch.no_grad()
-def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int) -> dict:
+def validate_sweep(model, pairs: list[dict], k: int, sinkhorn_iters: int,
+                   thresholds: list[float]) -> dict[float, dict]:
     """Eval-mode (inference) precision, recall and matches per pair on fixed validation pairs
-    (training photos, another data seed: never the held-out evaluation sets)."""
+    (training photos, another data seed: never the held-out evaluation sets) at each match
+    threshold, from one forward pass per pair: a mutual match passes t iff its score > t, as in
+    ``model.extract_matches``, and the mutual check does not depend on t. The train/eval mode of
+    every module is restored."""
     was_training = model.training
     modes = [m.training for m in model.modules()]
     model.eval()
-    c = p = g = pred = 0
+    acc = {t: [0, 0, 0, 0] for t in thresholds}
     for pair in pairs:
         b = to_batch([pair])
-        out = model(b, k=k, sinkhorn_iters=sinkhorn_iters)
-        for pm, gm in [(out["matches0"], b["gt_matches0"]), (out["matches1"], b["gt_matches1"])]:
-            cc, pp, gg = match_counts(pm, gm)
-            c, p, g = c + cc, p + pp, g + gg
-        pred += int((out["matches0"] >= 0).sum())
-    for m, t in zip(model.modules(), modes):
-        m.training = t
+        out = model(b, k=k, sinkhorn_iters=sinkhorn_iters, threshold=0.0)
+        for t in thresholds:
+            for m, sc, gt in [("matches0", "mscores0", "gt_matches0"),
+                              ("matches1", "mscores1", "gt_matches1")]:
+                pred = torch.where(out[sc] > t, out[m], -1)
+                c, p, g = match_counts(pred, b[gt])
+                acc[t][0] += c
+                acc[t][1] += p
+                acc[t][2] += g
+            acc[t][3] += int((torch.where(out["mscores0"] > t, out["matches0"], -1) >= 0).sum())
+    for m, mode in zip(model.modules(), modes):
+        m.training = mode
     assert model.training == was_training
-    return {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
-            "val_matches": pred / max(1, len(pairs))}
+    return {t: {"val_precision": c / max(1, p), "val_recall": c / max(1, g),
+                "val_matches": n / max(1, len(pairs))} for t, (c, p, g, n) in acc.items()}
+
+
+def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int,
+             threshold: float = 0.2) -> dict:
+    """``validate_sweep`` at one threshold (the model's default 0.2)."""
+    return validate_sweep(model, pairs, k, sinkhorn_iters, [threshold])[threshold]
 
 
 def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
