@@ -65,6 +65,17 @@ DEBIAN_PHOTOS = {
                                     for f in ["BytheWater", "ColorfulCups", "EveningGlow",
                                               "FallenLeaf", "Grey", "OneStandsOut", "Path"]],
 }
+# The exact package versions set v2 was built from (bookworm; session 5), fetched pinned, and the
+# sha256 of every listed member as packaged (train/photos_v2.sha256): a later fetch that would
+# train on other pixels fails instead of silently changing the data.
+DEBIAN_VERSIONS = {
+    "mate-backgrounds": "1.26.0-1",
+    "gnome-backgrounds": "43.1-1",
+    "lomiri-wallpapers-16.04": "20.04.0-2",
+    "lomiri-wallpapers-20.04": "20.04.0-2",
+    "plasma-workspace-wallpapers": "4:5.27.5-2",
+}
+DEBIAN_SUMS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "photos_v2.sha256")
 PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", "/work/.cache/photos")
 PHOTO_SETS = ("v1", "v2")
 PHOTO_MAX_SIDE = 1600  # fetched photos are downscaled (INTER_AREA) so that the long side <= this
@@ -98,26 +109,55 @@ def debian_photos(photo_dir: str = PHOTO_DIR) -> list[str]:
     return files
 
 
-def fetch_debian_photos(out: str) -> None:
-    """apt-get download each package of DEBIAN_PHOTOS, unpack it in a temporary directory, write
-    the listed photos downscaled to PHOTO_MAX_SIDE as PNG into out, with a manifest."""
+def read_debian_sums(path: str = DEBIAN_SUMS) -> dict[str, str]:
+    """`pkg/member` -> sha256 of the member as packaged (sha256sum format)."""
+    sums = {}
+    with open(path) as fh:
+        for line in fh:
+            if line.strip():
+                digest, name = line.split(maxsplit=1)
+                sums[name.strip()] = digest
+    return sums
+
+
+def fetch_debian_photos(out: str, write_sums: bool = False) -> None:
+    """apt-get download each package of DEBIAN_PHOTOS at its DEBIAN_VERSIONS version, unpack it in
+    a temporary directory, check every listed member against DEBIAN_SUMS (or, with write_sums,
+    write that file), write the photos downscaled to PHOTO_MAX_SIDE as PNG into out, with a
+    manifest (sha256 of the PNG, package file, member)."""
     import hashlib
     import subprocess
     import tempfile
 
+    sums = {} if write_sums else read_debian_sums()
     os.makedirs(out, exist_ok=True)
-    manifest = []
+    manifest, new_sums = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for pkg, members in DEBIAN_PHOTOS.items():
-            subprocess.run(["apt-get", "download", pkg], cwd=tmp, check=True,
-                           stdout=subprocess.DEVNULL)
+            spec = f"{pkg}={DEBIAN_VERSIONS[pkg]}"
+            got = subprocess.run(["apt-get", "download", spec], cwd=tmp, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True)
+            if got.returncode != 0:
+                raise RuntimeError(f"apt-get download {spec} failed (is that version still in "
+                                   f"the archive?): {got.stderr.strip()}")
             deb = next(f for f in os.listdir(tmp) if f.startswith(pkg + "_") and f.endswith(".deb"))
             root = os.path.join(tmp, pkg)
             subprocess.run(["dpkg-deb", "-x", os.path.join(tmp, deb), root], check=True)
             for m in members:
-                im = cv2.imread(os.path.join(root, m), cv2.IMREAD_COLOR)
-                if im is None:
+                src = os.path.join(root, m)
+                if not os.path.exists(src):
                     raise FileNotFoundError(f"{m} in {deb}")
+                with open(src, "rb") as fh:
+                    digest = hashlib.sha256(fh.read()).hexdigest()
+                key = f"{pkg}/{m}"
+                if write_sums:
+                    new_sums.append(f"{digest}  {key}")
+                elif sums.get(key) != digest:
+                    raise RuntimeError(f"{key} in {deb}: sha256 {digest}, expected "
+                                       f"{sums.get(key)} ({DEBIAN_SUMS})")
+                im = cv2.imread(src, cv2.IMREAD_COLOR)
+                if im is None:
+                    raise ValueError(f"{m} in {deb} does not decode")
                 f = max(im.shape[:2]) / PHOTO_MAX_SIDE
                 if f > 1:
                     im = cv2.resize(im, (round(im.shape[1] / f), round(im.shape[0] / f)),
@@ -130,6 +170,10 @@ def fetch_debian_photos(out: str) -> None:
             os.remove(os.path.join(tmp, deb))
     with open(os.path.join(out, "MANIFEST"), "w") as fh:
         fh.write("\n".join(manifest) + "\n")
+    if write_sums:
+        with open(DEBIAN_SUMS, "w") as fh:
+            fh.write("\n".join(new_sums) + "\n")
+        print(f"wrote {DEBIAN_SUMS}")
     print(f"{len(manifest)} photos in {out}")
 
 
@@ -445,13 +489,15 @@ def main() -> None:
     g.add_argument("--photos", choices=PHOTO_SETS, default="v1", help="training photo set")
     f = sub.add_parser("photos", help="fetch the Debian photos of set v2 (apt-get download)")
     f.add_argument("--out", default=PHOTO_DIR)
+    f.add_argument("--write-sums", action="store_true",
+                   help=f"write {os.path.basename(DEBIAN_SUMS)} instead of checking against it")
     v = sub.add_parser("show", help="draw a few pairs with GT matches to a PNG")
     v.add_argument("--out", default="/tmp/pairs.png")
     v.add_argument("--n", type=int, default=512)
     v.add_argument("--count", type=int, default=4)
     args = ap.parse_args()
     if args.cmd == "photos":
-        fetch_debian_photos(args.out)
+        fetch_debian_photos(args.out, args.write_sums)
         return
     photos = train_photos(photo_set=getattr(args, "photos", "v1"))
     if args.cmd == "gen":
