@@ -36,6 +36,7 @@ async fn round_trip_equals_engine_bit_for_bit() {
     assert_eq!(info.content_sha256, model.info().file_sha256);
     assert_eq!(info.descriptor_dim, 32);
     assert_eq!(info.heads as usize, model.config().heads);
+    assert_eq!(info.default_threshold, model.default_options().threshold);
     let limits = info.limits.unwrap();
     assert_eq!(limits.workers, 1);
     assert_eq!(limits.max_keypoints_per_image, 8192);

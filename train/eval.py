@@ -33,7 +33,7 @@ cv2.setNumThreads(1)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
-from export import load_model  # noqa: E402
+from export import default_threshold, load_model  # noqa: E402
 from model import Config, MaKeGNN  # noqa: E402
 
 DEV = os.path.join(D.DATA_ROOT, "dev")
@@ -395,7 +395,9 @@ def main() -> None:
     ap.add_argument("--ratio", type=float, default=128 / 1000,
                     help="BCAS sampling ratio (training ratio by default; the service default "
                     "is 128/2000 for 2000 keypoints)")
-    ap.add_argument("--threshold", type=float, default=0.2)
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="match threshold (default: the weights files' `match_threshold`, which "
+                    "must agree, else 0.2, as the service does)")
     ap.add_argument("--sweep", default="0.1,0.3,0.5,0.7",
                     help="further match thresholds reported for the models (same forward pass)")
     args = ap.parse_args()
@@ -411,6 +413,13 @@ def main() -> None:
         sets["tum"] = (tum_set(args.n), "P")
     print(f"features: {time.time() - t:.1f}s", flush=True)
     methods = {"NN + ratio 0.8": nn_matcher(0.8, False), "mutual NN": nn_matcher(None, True)}
+    if args.threshold is None:
+        own = {default_threshold(w.split("=", 1)[-1]) for w in args.weights
+               if w.endswith(".safetensors")} or {0.2}
+        if len(own) > 1:
+            sys.exit(f"the weights files ask for different match thresholds {sorted(own)}: "
+                     "pass --threshold")
+        args.threshold = own.pop()
     for w in args.weights:
         label, path = w.split("=", 1) if "=" in w else (os.path.basename(w), w)
         methods[label] = model_matcher(load_any(path), args.ratio, min([args.threshold, *sweep]))

@@ -49,6 +49,15 @@ def save_model(model: MaKeGNN, path: str, f16: bool = False, name: str = "makegn
     save_file(tensors, path, metadata=meta)
 
 
+def default_threshold(path: str) -> float:
+    """The match threshold a weights file asks for (`match_threshold` metadata, calibrated on
+    validation by train/pick.py), else the service default 0.2; the Rust engine reads the same."""
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as f:
+        return float((f.metadata() or {}).get("match_threshold", "0.2"))
+
+
 def load_model(path: str) -> MaKeGNN:
     from safetensors import safe_open
 

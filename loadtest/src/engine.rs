@@ -5,7 +5,7 @@
 use crate::pairs::{Correctness, PairSet};
 use crate::report::{Accuracy, Latency};
 use hdrhistogram::Histogram;
-use makegnn::engine::{MatchOptions, Model, Workspace};
+use makegnn::engine::{Model, Workspace};
 use serde::Serialize;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Barrier, Mutex};
@@ -51,7 +51,8 @@ pub struct EngineConfig {
 }
 
 pub fn run(model: Arc<Model>, set: Arc<PairSet>, cfg: &EngineConfig) -> Result<EngineRun, String> {
-    let opts = MatchOptions::default();
+    // The options the service gives a request that sets none.
+    let opts = model.default_options();
     // Reference pass: every distinct pair once (also warms the code and the workspace).
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(cfg.threads_per_worker.max(1))

@@ -115,7 +115,8 @@ pub const DEFAULT_RATIO: f64 = 128.0 / 2000.0;
 /// Per-call options.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MatchOptions {
-    /// Keep a mutual match only when its score exceeds this (default 0.2).
+    /// Keep a mutual match only when its score exceeds this (default 0.2, or the weights file's
+    /// `match_threshold`: `Model::default_options`).
     pub threshold: f32,
     /// Sinkhorn iterations (default 100).
     pub sinkhorn_iters: usize,
@@ -142,6 +143,30 @@ impl Default for MatchOptions {
             return_indices: false,
             keep_intermediates: false,
         }
+    }
+}
+
+impl MatchOptions {
+    /// The defaults of a weights file: `MatchOptions::default()` with the file's calibrated
+    /// `match_threshold` where its metadata carries one (docs/weights.md).
+    pub(crate) fn from_metadata(
+        meta: &std::collections::BTreeMap<String, String>,
+    ) -> Result<Self, WeightsError> {
+        let mut opts = MatchOptions::default();
+        if let Some(v) = meta.get("match_threshold") {
+            let t: f32 = v.trim().parse().map_err(|_| WeightsError::BadMetadata {
+                key: "match_threshold",
+                value: v.clone(),
+            })?;
+            if !(t.is_finite() && (0.0..=1.0).contains(&t)) {
+                return Err(WeightsError::BadMetadata {
+                    key: "match_threshold",
+                    value: v.clone(),
+                });
+            }
+            opts.threshold = t;
+        }
+        Ok(opts)
     }
 }
 

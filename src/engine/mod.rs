@@ -121,6 +121,7 @@ pub struct Workspace {
 pub struct Model {
     cfg: ModelConfig,
     info: ModelInfo,
+    defaults: MatchOptions,
     encoder: Encoder,
     ica: Vec<IcaLayer>,
     bcas: Vec<Predictor>,
@@ -141,6 +142,7 @@ impl Model {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightsError> {
         let (cfg, info, mut t) = weights::parse(bytes)?;
+        let defaults = MatchOptions::from_metadata(&info.metadata)?;
         let (dim, heads) = (cfg.descriptor_dim, cfg.heads);
         let encoder = Encoder::load(&mut t, dim, &cfg.encoder_channels, cfg.encoder_scores)?;
         let ica = (0..cfg.ica_layers)
@@ -157,6 +159,7 @@ impl Model {
         Ok(Model {
             cfg,
             info,
+            defaults,
             encoder,
             ica,
             bcas,
@@ -171,6 +174,12 @@ impl Model {
 
     pub fn info(&self) -> &ModelInfo {
         &self.info
+    }
+
+    /// The options a request starts from: `MatchOptions::default()` with the weights file's
+    /// calibrated `match_threshold`, if it has one.
+    pub fn default_options(&self) -> MatchOptions {
+        self.defaults.clone()
     }
 
     /// Check one image's input against the model: lengths, finiteness, image bounds.

@@ -286,6 +286,17 @@ pub fn write_weights(
     name: &str,
     version: &str,
 ) -> Vec<u8> {
+    write_weights_with(cfg, tensors, name, version, &[])
+}
+
+/// [`write_weights`] with further metadata entries (`train_steps`, `match_threshold`, ...).
+pub fn write_weights_with(
+    cfg: &ModelConfig,
+    tensors: &[RawTensor],
+    name: &str,
+    version: &str,
+    extra: &[(&str, &str)],
+) -> Vec<u8> {
     use safetensors::tensor::TensorView;
     let mut sorted: Vec<&RawTensor> = tensors.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(&b.0));
@@ -315,6 +326,7 @@ pub fn write_weights(
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
+    .chain(extra.iter().map(|(k, v)| (k.to_string(), v.to_string())))
     .collect();
     let views: Vec<(String, TensorView<'_>)> = sorted
         .iter()
@@ -342,7 +354,7 @@ pub fn random_weights(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::Model;
+    use crate::engine::{MatchOptions, Model};
 
     #[test]
     fn random_weights_load_for_both_architectures() {
@@ -376,6 +388,42 @@ mod tests {
         ));
         // garbage
         assert!(Model::from_bytes(b"not a weights file").is_err());
+    }
+
+    #[test]
+    fn a_calibrated_match_threshold_becomes_the_default_and_a_bad_one_is_refused() {
+        let cfg = ModelConfig {
+            ica_layers: 1,
+            bcas_layers: 1,
+            ..ModelConfig::paper()
+        };
+        let t = random_tensors(&cfg, 5);
+        let load = |extra: &[(&str, &str)]| {
+            Model::from_bytes(&write_weights_with(&cfg, &t, "t", "0", extra))
+        };
+        let plain = load(&[]).expect("loads");
+        assert_eq!(plain.default_options(), MatchOptions::default());
+        let calibrated = load(&[("match_threshold", "0.3")]).expect("loads");
+        assert_eq!(calibrated.default_options().threshold, 0.3);
+        assert_eq!(
+            MatchOptions {
+                threshold: 0.2,
+                ..calibrated.default_options()
+            },
+            MatchOptions::default()
+        );
+        for bad in ["1.5", "-0.1", "NaN", "inf", "0.3x", ""] {
+            assert!(
+                matches!(
+                    load(&[("match_threshold", bad)]),
+                    Err(WeightsError::BadMetadata {
+                        key: "match_threshold",
+                        ..
+                    })
+                ),
+                "{bad:?} accepted"
+            );
+        }
     }
 
     fn with(cfg: &ModelConfig, f: impl FnOnce(&mut Vec<RawTensor>)) -> Result<Model, WeightsError> {

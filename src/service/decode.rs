@@ -134,9 +134,12 @@ fn decode_image(
     })
 }
 
-/// Proto options to engine options; unset fields keep the model defaults.
-pub fn decode_options(o: Option<proto::MatchOptions>) -> Result<MatchOptions, ServiceError> {
-    let mut opts = MatchOptions::default();
+/// Proto options over `defaults` (the model's: `Model::default_options`); unset fields keep them.
+pub fn decode_options(
+    defaults: MatchOptions,
+    o: Option<proto::MatchOptions>,
+) -> Result<MatchOptions, ServiceError> {
+    let mut opts = defaults;
     let Some(o) = o else { return Ok(opts) };
     if let Some(t) = o.threshold {
         opts.threshold = t;
@@ -181,7 +184,7 @@ pub fn decode_request(
     let dim = model.config().descriptor_dim;
     let a = decode_image("image0", req.image0, dim, limits)?;
     let b = decode_image("image1", req.image1, dim, limits)?;
-    let options = decode_options(req.options)?;
+    let options = decode_options(model.default_options(), req.options)?;
     model.validate_image("image0", &a.as_input())?;
     model.validate_image("image1", &b.as_input())?;
     model.validate_options(&options)?;
@@ -190,4 +193,31 @@ pub fn decode_request(
         images: [a, b],
         options,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unset_options_keep_the_model_defaults_and_set_ones_override_them() {
+        let calibrated = MatchOptions {
+            threshold: 0.3,
+            ..MatchOptions::default()
+        };
+        let got = decode_options(calibrated.clone(), None).expect("no options");
+        assert_eq!(got, calibrated);
+        let got = decode_options(calibrated.clone(), Some(proto::MatchOptions::default()))
+            .expect("empty options");
+        assert_eq!(got, calibrated);
+        let got = decode_options(
+            calibrated,
+            Some(proto::MatchOptions {
+                threshold: Some(0.05),
+                ..Default::default()
+            }),
+        )
+        .expect("threshold set");
+        assert_eq!(got.threshold, 0.05);
+    }
 }

@@ -191,6 +191,7 @@ impl Shared {
                 max_queue_delay_us: l.max_queue_delay.as_micros() as u64,
             }),
             metadata: info.metadata.clone().into_iter().collect(),
+            default_threshold: self.model.default_options().threshold,
         }
     }
 }

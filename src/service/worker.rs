@@ -11,7 +11,7 @@ use super::backend::Backend;
 use super::error::ServiceError;
 use super::metrics::Metrics;
 use super::queue::{Batch, JobResult, Queue};
-use crate::engine::{ImageInput, MatchOptions, Model, Workspace};
+use crate::engine::{ImageInput, Model, Workspace};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -78,7 +78,7 @@ fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize
         width: 640.0,
         height: 480.0,
     };
-    let opts = MatchOptions::default();
+    let opts = model.default_options();
     let _ = pool.install(|| model.forward(ws, &a, &b, &opts));
 }
 

@@ -138,7 +138,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata")
+    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold")
     class MetadataEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -157,6 +157,7 @@ class ModelInfo(_message.Message):
     ENCODER_CHANNELS_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     content_sha256: str
@@ -168,4 +169,5 @@ class ModelInfo(_message.Message):
     encoder_channels: _containers.RepeatedScalarFieldContainer[int]
     limits: ServerLimits
     metadata: _containers.ScalarMap[str, str]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    default_threshold: float
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ...) -> None: ...
