@@ -200,6 +200,10 @@ fn info(weights: &PathBuf) -> ExitCode {
     println!("bcas_layers:      {}", c.bcas_layers);
     println!("encoder_channels: {:?}", c.encoder_channels);
     println!("encoder_scores:   {}", c.encoder_scores);
+    println!(
+        "threshold:        {} (default of requests that set none)",
+        model.default_options().threshold
+    );
     println!("metadata:");
     for (k, v) in &i.metadata {
         println!("  {k} = {v}");

@@ -28,6 +28,7 @@ fn info_prints_config() {
     let s = String::from_utf8_lossy(&out.stdout);
     assert!(s.contains("descriptor_dim:   32"), "{s}");
     assert!(s.contains("name:             tiny_makegnn"), "{s}");
+    assert!(s.contains("threshold:        0.2 "), "{s}");
 }
 
 #[test]
