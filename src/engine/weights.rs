@@ -365,13 +365,18 @@ mod tests {
         }
     }
 
-    #[test]
-    fn corrupt_files_are_refused_with_a_reason() {
-        let cfg = ModelConfig {
+    /// The paper architecture with one ICA and one BCAS layer: small, every tensor kind.
+    fn one_layer_each() -> ModelConfig {
+        ModelConfig {
             ica_layers: 1,
             bcas_layers: 1,
             ..ModelConfig::paper()
-        };
+        }
+    }
+
+    #[test]
+    fn corrupt_files_are_refused_with_a_reason() {
+        let cfg = one_layer_each();
         let bytes = random_weights(&cfg, 1);
         // truncated
         assert!(matches!(
@@ -392,11 +397,7 @@ mod tests {
 
     #[test]
     fn a_calibrated_match_threshold_becomes_the_default_and_a_bad_one_is_refused() {
-        let cfg = ModelConfig {
-            ica_layers: 1,
-            bcas_layers: 1,
-            ..ModelConfig::paper()
-        };
+        let cfg = one_layer_each();
         let t = random_tensors(&cfg, 5);
         let load = |extra: &[(&str, &str)]| {
             Model::from_bytes(&write_weights_with(&cfg, &t, "t", "0", extra))
@@ -434,11 +435,7 @@ mod tests {
 
     #[test]
     fn missing_misshapen_wrong_dtype_and_extra_tensors_are_named() {
-        let cfg = ModelConfig {
-            ica_layers: 1,
-            bcas_layers: 1,
-            ..ModelConfig::paper()
-        };
+        let cfg = one_layer_each();
         let err = with(&cfg, |t| {
             t.retain(|x| x.0 != "mkaca.0.refine.attn.v.weight")
         })
