@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
 from export import default_threshold, load_model  # noqa: E402
-from model import Config, MaKeGNN  # noqa: E402
+from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 DEV = os.path.join(D.DATA_ROOT, "dev")
 # every AUC is reported per estimator: result key -> OpenCV method
@@ -413,15 +413,15 @@ def main() -> None:
         sets["tum"] = (tum_set(args.n), "P")
     print(f"features: {time.time() - t:.1f}s", flush=True)
     methods = {"NN + ratio 0.8": nn_matcher(0.8, False), "mutual NN": nn_matcher(None, True)}
+    specs = [w.split("=", 1) if "=" in w else (os.path.basename(w), w) for w in args.weights]
     if args.threshold is None:
-        own = {default_threshold(w.split("=", 1)[-1]) for w in args.weights
-               if w.endswith(".safetensors")} or {0.2}
+        own = {default_threshold(path) for _, path in specs
+               if path.endswith(".safetensors")} or {DEFAULT_THRESHOLD}
         if len(own) > 1:
             sys.exit(f"the weights files ask for different match thresholds {sorted(own)}: "
                      "pass --threshold")
         args.threshold = own.pop()
-    for w in args.weights:
-        label, path = w.split("=", 1) if "=" in w else (os.path.basename(w), w)
+    for label, path in specs:
         methods[label] = model_matcher(load_any(path), args.ratio, min([args.threshold, *sweep]))
     res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)

@@ -12,7 +12,7 @@ import json
 import torch
 from safetensors.torch import load_file, save_file
 
-from model import Config, MaKeGNN
+from model import DEFAULT_THRESHOLD, Config, MaKeGNN
 
 FORMAT = "makegnn"
 FORMAT_VERSION = "1"
@@ -51,11 +51,11 @@ def save_model(model: MaKeGNN, path: str, f16: bool = False, name: str = "makegn
 
 def default_threshold(path: str) -> float:
     """The match threshold a weights file asks for (`match_threshold` metadata, calibrated on
-    validation by train/pick.py), else the service default 0.2; the Rust engine reads the same."""
+    validation by train/pick.py), else DEFAULT_THRESHOLD; the Rust engine reads the same."""
     from safetensors import safe_open
 
     with safe_open(path, "pt") as f:
-        return float((f.metadata() or {}).get("match_threshold", "0.2"))
+        return float((f.metadata() or {}).get("match_threshold", DEFAULT_THRESHOLD))
 
 
 def load_model(path: str) -> MaKeGNN:

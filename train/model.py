@@ -20,6 +20,8 @@ BN_EPS = 1e-5
 CN_EPS = 1e-3
 NMS_SIGMA = 0.05
 DEFAULT_RATIO = 128.0 / 2000.0
+# Match threshold of a file without `match_threshold` metadata (the Rust engine's default too).
+DEFAULT_THRESHOLD = 0.2
 
 
 @dataclass
@@ -328,7 +330,8 @@ class MaKeGNN(nn.Module):
         return desc + self.kenc(x)
 
     def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
-                sinkhorn_iters: int = 100, threshold: float = 0.2, keep: bool = False) -> dict:
+                sinkhorn_iters: int = 100, threshold: float = DEFAULT_THRESHOLD,
+                keep: bool = False) -> dict:
         """data: kpts0/1 (B, n, 2) pixels, size0/1 (B, 2) = (W, H), desc0/1 (B, n, D),
         optional scores0/1 (B, n). Returns log_P, matches, scores, gammas (per BCAS layer),
         sampled indices; with keep=True also the intermediate features."""

@@ -34,7 +34,7 @@ cv2.setNumThreads(1)
 import data as D  # noqa: E402
 from eval import nn_match  # noqa: E402
 from export import save_model  # noqa: E402
-from model import Config, MaKeGNN  # noqa: E402
+from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 EPS = 1e-6
 DEVICE = torch.device("cpu")  # --device
@@ -210,8 +210,8 @@ def validate_sweep(model, pairs: list[dict], k: int, sinkhorn_iters: int,
 
 
 def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int,
-             threshold: float = 0.2) -> dict:
-    """``validate_sweep`` at one threshold (the model's default 0.2)."""
+             threshold: float = DEFAULT_THRESHOLD) -> dict:
+    """``validate_sweep`` at one threshold."""
     return validate_sweep(model, pairs, k, sinkhorn_iters, [threshold])[threshold]
 
 

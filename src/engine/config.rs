@@ -147,6 +147,11 @@ impl Default for MatchOptions {
 }
 
 impl MatchOptions {
+    /// A match threshold is a score in [0, 1].
+    pub(crate) fn valid_threshold(t: f32) -> bool {
+        t.is_finite() && (0.0..=1.0).contains(&t)
+    }
+
     /// The defaults of a weights file: `MatchOptions::default()` with the file's calibrated
     /// `match_threshold` where its metadata carries one (docs/weights.md).
     pub(crate) fn from_metadata(
@@ -154,17 +159,15 @@ impl MatchOptions {
     ) -> Result<Self, WeightsError> {
         let mut opts = MatchOptions::default();
         if let Some(v) = meta.get("match_threshold") {
-            let t: f32 = v.trim().parse().map_err(|_| WeightsError::BadMetadata {
-                key: "match_threshold",
-                value: v.clone(),
-            })?;
-            if !(t.is_finite() && (0.0..=1.0).contains(&t)) {
-                return Err(WeightsError::BadMetadata {
+            opts.threshold = v
+                .trim()
+                .parse()
+                .ok()
+                .filter(|&t| Self::valid_threshold(t))
+                .ok_or_else(|| WeightsError::BadMetadata {
                     key: "match_threshold",
                     value: v.clone(),
-                });
-            }
-            opts.threshold = t;
+                })?;
         }
         Ok(opts)
     }

@@ -257,7 +257,7 @@ impl Model {
 
     /// Check the options.
     pub fn validate_options(&self, o: &MatchOptions) -> Result<(), EngineError> {
-        if !(o.threshold.is_finite() && (0.0..=1.0).contains(&o.threshold)) {
+        if !MatchOptions::valid_threshold(o.threshold) {
             return Err(EngineError::invalid(
                 "options.threshold",
                 "must lie in [0, 1]",
