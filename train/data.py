@@ -65,6 +65,56 @@ DEBIAN_PHOTOS = {
                                     for f in ["BytheWater", "ColorfulCups", "EveningGlow",
                                               "FallenLeaf", "Grey", "OneStandsOut", "Path"]],
 }
+# Photo set "v3" (session 7) adds real photographs from nine more bookworm packages (surveyed
+# for photos vs. art and for licences; train/README.md): GCompris' monument and world-music
+# photos (inside Qt resource bundles: a member "X.rcc:/path" is the resource /path of the bundle
+# X.rcc, read by ``rcc_read``), Tux Paint's photo templates, LXQt and Palapeli photos, and photos
+# in the Qt, Kivy and scikit-learn example data. Left out on purpose: opencv-doc (it also ships
+# the Oxford graffiti and Leuven images, one of them a held-out photo here), and photos with no
+# per-file source or licence (tuxtype-data, digikam-data).
+_GC_MONUMENTS = "usr/share/gcompris-qt/rcc/explore_monuments.rcc:" \
+    "/gcompris/src/activities/explore_monuments/resource"
+_GC_MUSIC = "usr/share/gcompris-qt/rcc/explore_world_music.rcc:" \
+    "/gcompris/src/activities/explore_world_music/resource/music"
+_QT5 = "usr/lib/x86_64-linux-gnu/qt5/examples"
+DEBIAN_PHOTOS_V3 = {
+    "gcompris-qt-data": [f"{_GC_MONUMENTS}/{d}/{f}.webp" for d, fs in [
+        ("egypt", ["greatPyramidOfGiza"]),
+        ("france", ["arlesAmphitheater", "chateaudeChambord", "chateaudeChenonceau",
+                    "citedeCarcassonne", "eiffelTower", "montStMichel", "palaisdesPapes",
+                    "pontduGard", "reimsCathedral", "rocamadour"]),
+        ("germany", ["aulaPalatina", "berlinCathedral", "brandenburgGate",
+                     "neuschwansteinCastle", "schwerinPalace", "trierImperialBaths",
+                     "wormsCathedral"]),
+        ("india", ["ajantaCave", "charminar", "gatewayofIndia", "goldenTemple", "greatStupa",
+                   "hawaMahal", "konarkSunTemple", "mysorePalace", "qutubMinar", "rangGhar",
+                   "victoriaMemorial"]),
+        ("usa", ["canyondeChelly", "castillodeSanMarcos", "castleClinton", "fortSumter",
+                 "georgeWashingtonBirthplace", "lincolnMemorial", "mountRushmore", "navajo",
+                 "statueofLiberty"]),
+        ("wonders", ["chichenItza", "christTheRedeemer", "colosseum", "greatWallofChina",
+                     "machuPicchu", "petra", "tajMahal"]),
+    ] for f in fs] + [f"{_GC_MUSIC}/{f}.webp" for f in [
+        "africa", "america", "australia", "italy", "japan", "mexico", "orchestra"]],
+    "tuxpaint-data": [f"usr/share/tuxpaint/templates/{f}.jpg" for f in [
+        "burnt_bark", "cliff", "corn_maze", "lighthouse", "mossy_log", "mudstone", "ocean_splash",
+        "ocean_waves", "redwoods_above", "rocks", "sheep", "wool_mill_machine", "trees_above",
+        "trees_at_dusk"]],
+    "lxqt-themes": [f"usr/share/lxqt/wallpapers/{f}" for f in [
+        "flowers.png", "after-the-rain.jpg", "this-is-not-windows.jpg", "cloud.png",
+        "butterfly.png"]],
+    "palapeli-data": [f"usr/share/palapeli/collection/{f}.jpg" for f in [
+        "castle-maintenon", "cincinnati-bridge", "citrus-fruits", "european-honey-bee",
+        "panther-chameleon-female"]],
+    "python-kivy-examples": ["usr/share/kivy-examples/demo/pictures/images/Wall.jpg",
+                             "usr/share/kivy-examples/demo/pictures/images/faust_github.jpg",
+                             "usr/share/kivy-examples/widgets/cityCC0.png"],
+    "qtdeclarative5-examples": [f"{_QT5}/quick/customitems/scrollbar/pics/niagara_falls.jpg",
+                                f"{_QT5}/quick/touchinteraction/flickable/content/cork.jpg"],
+    "qtmultimedia5-examples": [f"{_QT5}/multimedia/video/qmlvideo/images/leaves.jpg"],
+    "python3-sklearn": [f"usr/lib/python3/dist-packages/sklearn/datasets/images/{f}.jpg"
+                        for f in ["china", "flower"]],
+}
 # The exact package versions set v2 was built from (bookworm; session 5), fetched pinned, and the
 # sha256 of every listed member as packaged (train/photos_v2.sha256): a later fetch that would
 # train on other pixels fails instead of silently changing the data.
@@ -74,10 +124,35 @@ DEBIAN_VERSIONS = {
     "lomiri-wallpapers-16.04": "20.04.0-2",
     "lomiri-wallpapers-20.04": "20.04.0-2",
     "plasma-workspace-wallpapers": "4:5.27.5-2",
+    # set v3 (session 7), all from bookworm's release pool
+    "gcompris-qt-data": "3.1-2",
+    "tuxpaint-data": "1:0.9.28-sdl2-1",
+    "lxqt-themes": "1.2.0-1",
+    "palapeli-data": "4:22.12.3-1",
+    "python-kivy-examples": "2.1.0-1",
+    "qtdeclarative5-examples": "5.15.8+dfsg-3",
+    "qtmultimedia5-examples": "5.15.8-2",
+    "python3-sklearn": "1.2.1+dfsg-1",
 }
-DEBIAN_SUMS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "photos_v2.sha256")
+# Twelve of set v3's photos are never trained on: they validate on photos the model has not
+# seen (train.py / pick.py --val-photos unseen), as the held-out evaluation photos are unseen,
+# where the default validation pairs are new warps of training photos.
+VAL_UNSEEN = {
+    "gcompris-qt-data": [f"{_GC_MONUMENTS}/{f}.webp" for f in [
+        "france/reimsCathedral", "germany/berlinCathedral", "germany/wormsCathedral",
+        "india/mysorePalace", "india/victoriaMemorial", "usa/castleClinton",
+        "wonders/colosseum", "wonders/petra"]] + [f"{_GC_MUSIC}/orchestra.webp"],
+    "tuxpaint-data": ["usr/share/tuxpaint/templates/wool_mill_machine.jpg"],
+    "palapeli-data": ["usr/share/palapeli/collection/cincinnati-bridge.jpg"],
+    "python-kivy-examples": ["usr/share/kivy-examples/demo/pictures/images/Wall.jpg"],
+}
+_HERE = os.path.dirname(os.path.abspath(__file__))
+DEBIAN_SUMS = os.path.join(_HERE, "photos_v2.sha256")
+# the Debian photos each set adds, and the file holding the sha256 of its members as packaged
+DEBIAN_SETS = {"v2": (DEBIAN_PHOTOS, DEBIAN_SUMS),
+               "v3": (DEBIAN_PHOTOS_V3, os.path.join(_HERE, "photos_v3.sha256"))}
 PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", "/work/.cache/photos")
-PHOTO_SETS = ("v1", "v2")
+PHOTO_SETS = ("v1", "v2", "v3")
 PHOTO_MAX_SIDE = 1600  # fetched photos are downscaled (INTER_AREA) so that the long side <= this
 
 WIDTH, HEIGHT = 640, 480
@@ -93,20 +168,84 @@ def skimage_dir() -> str:
 
 
 def debian_photo_name(pkg: str, member: str) -> str:
-    """File name of a fetched Debian photo in PHOTO_DIR: package + the distinguishing path part."""
+    """File name of a fetched Debian photo in PHOTO_DIR: package + the distinguishing path part
+    (a KDE wallpaper's theme directory for .../THEME/contents/images/WxH.jpg, else the stem)."""
     parts = member.split("/")
-    stem = parts[-4] if parts[-2] == "images" else os.path.splitext(parts[-1])[0]
+    wallpaper = len(parts) >= 4 and parts[-3:-1] == ["contents", "images"]
+    stem = parts[-4] if wallpaper else os.path.splitext(parts[-1])[0]
     return f"{pkg}__{stem}.png"
 
 
-def debian_photos(photo_dir: str = PHOTO_DIR) -> list[str]:
+def debian_photos(photo_dir: str = PHOTO_DIR, photo_set: str = "v2",
+                  exclude: dict[str, list[str]] | None = None) -> list[str]:
+    """The fetched Debian photos set photo_set adds (v2's or v3's; "unseen": VAL_UNSEEN), in
+    list order, less those listed in exclude."""
+    members = VAL_UNSEEN if photo_set == "unseen" else DEBIAN_SETS[photo_set][0]
+    skip = {(pkg, m) for pkg, ms in (exclude or {}).items() for m in ms}
     files = [os.path.join(photo_dir, debian_photo_name(pkg, m))
-             for pkg, members in DEBIAN_PHOTOS.items() for m in members]
+             for pkg, ms in members.items() for m in ms if (pkg, m) not in skip]
     missing = [f for f in files if not os.path.exists(f)]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} photos of set v2 missing (first: {missing[0]}): "
-                                f"run `python train/data.py photos --out {photo_dir}`")
+        raise FileNotFoundError(f"{len(missing)} photos of set {photo_set} missing (first: "
+                                f"{missing[0]}): run `python train/data.py photos --set "
+                                f"{photo_set} --out {photo_dir}`")
     return files
+
+
+def rcc_read(path: str, inner: str) -> bytes:
+    """The bytes of resource ``inner`` (e.g. "/gcompris/src/x.webp") in the Qt resource bundle
+    ``path`` (rcc binary format versions 1-3: header "qres", version, then the offsets of the
+    tree, data and names sections; a tree node is 14 bytes (v1) or 22 (v2+: a modification time
+    follows); names are UTF-16BE with a length and a hash; a directory node holds its child
+    count and first child index; a file node the offset of its data, a 4-byte length and the
+    bytes, zlib-compressed behind a 4-byte size when flag 1 is set)."""
+    import struct
+    import zlib
+
+    with open(path, "rb") as fh:
+        b = fh.read()
+    if b[:4] != b"qres":
+        raise ValueError(f"{path} is not a Qt resource bundle")
+    version, tree, data, names = struct.unpack(">IIII", b[4:20])
+    node_size = 14 if version == 1 else 22
+
+    def node(i: int) -> tuple[int, int, bytes]:
+        o = tree + i * node_size
+        name_off, flags = struct.unpack(">IH", b[o:o + 6])
+        return name_off, flags, b[o + 6:o + 14]
+
+    def name(off: int) -> str:
+        length = struct.unpack(">H", b[names + off:names + off + 2])[0]
+        return b[names + off + 6:names + off + 6 + 2 * length].decode("utf-16-be")
+
+    i = 0
+    for part in [p for p in inner.split("/") if p]:
+        _, flags, rest = node(i)
+        if not flags & 2:
+            raise FileNotFoundError(f"{inner} in {path}: {part!r} is under a file")
+        count, first = struct.unpack(">II", rest)
+        i = next((c for c in range(first, first + count) if name(node(c)[0]) == part), -1)
+        if i < 0:
+            raise FileNotFoundError(f"{inner} in {path}")
+    _, flags, rest = node(i)
+    if flags & 2:
+        raise IsADirectoryError(f"{inner} in {path}")
+    if flags & 4:
+        raise ValueError(f"{inner} in {path} is zstd-compressed (not supported)")
+    off = data + struct.unpack(">I", rest[4:8])[0]
+    size = struct.unpack(">I", b[off:off + 4])[0]
+    blob = b[off + 4:off + 4 + size]
+    return zlib.decompress(blob[4:]) if flags & 1 else blob
+
+
+def read_member(root: str, member: str) -> bytes:
+    """The bytes of a listed member of a package unpacked at root ("X.rcc:/path" reads a
+    resource of a Qt bundle)."""
+    if ".rcc:" in member:
+        bundle, inner = member.split(".rcc:", 1)
+        return rcc_read(os.path.join(root, bundle + ".rcc"), inner)
+    with open(os.path.join(root, member), "rb") as fh:
+        return fh.read()
 
 
 def read_debian_sums(path: str = DEBIAN_SUMS) -> dict[str, str]:
@@ -120,65 +259,74 @@ def read_debian_sums(path: str = DEBIAN_SUMS) -> dict[str, str]:
     return sums
 
 
-def fetch_debian_photos(out: str, write_sums: bool = False) -> None:
-    """apt-get download each package of DEBIAN_PHOTOS at its DEBIAN_VERSIONS version, unpack it in
-    a temporary directory, check every listed member against DEBIAN_SUMS (or, with write_sums,
-    write that file), write the photos downscaled to PHOTO_MAX_SIDE as PNG into out, with a
-    manifest (sha256 of the PNG, package file, member)."""
+def fetch_debian_photos(out: str, photo_set: str = "v2", write_sums: bool = False) -> None:
+    """The Debian photos of photo_set (v2: set v2's; v3: set v2's and v3's): apt-get download each
+    package at its DEBIAN_VERSIONS version, unpack it in a temporary directory, check every listed
+    member against the set's sums file (or, with write_sums, write that file), write the photos
+    downscaled to PHOTO_MAX_SIDE as PNG into out, with a manifest (sha256 of the PNG, package
+    file, member)."""
     import hashlib
     import subprocess
     import tempfile
 
-    sums = {} if write_sums else read_debian_sums()
+    sets = [s for s in DEBIAN_SETS if PHOTO_SETS.index(s) <= PHOTO_SETS.index(photo_set)]
     os.makedirs(out, exist_ok=True)
-    manifest, new_sums = [], []
+    manifest = []
     with tempfile.TemporaryDirectory() as tmp:
-        for pkg, members in DEBIAN_PHOTOS.items():
-            spec = f"{pkg}={DEBIAN_VERSIONS[pkg]}"
-            got = subprocess.run(["apt-get", "download", spec], cwd=tmp, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.PIPE, text=True)
-            if got.returncode != 0:
-                raise RuntimeError(f"apt-get download {spec} failed (is that version still in "
-                                   f"the archive?): {got.stderr.strip()}")
-            deb = next(f for f in os.listdir(tmp) if f.startswith(pkg + "_") and f.endswith(".deb"))
-            root = os.path.join(tmp, pkg)
-            subprocess.run(["dpkg-deb", "-x", os.path.join(tmp, deb), root], check=True)
-            for m in members:
-                src = os.path.join(root, m)
-                if not os.path.exists(src):
-                    raise FileNotFoundError(f"{m} in {deb}")
-                with open(src, "rb") as fh:
-                    digest = hashlib.sha256(fh.read()).hexdigest()
-                key = f"{pkg}/{m}"
-                if write_sums:
-                    new_sums.append(f"{digest}  {key}")
-                elif sums.get(key) != digest:
-                    raise RuntimeError(f"{key} in {deb}: sha256 {digest}, expected "
-                                       f"{sums.get(key)} ({DEBIAN_SUMS})")
-                im = cv2.imread(src, cv2.IMREAD_COLOR)
-                if im is None:
-                    raise ValueError(f"{m} in {deb} does not decode")
-                f = max(im.shape[:2]) / PHOTO_MAX_SIDE
-                if f > 1:
-                    im = cv2.resize(im, (round(im.shape[1] / f), round(im.shape[0] / f)),
-                                    interpolation=cv2.INTER_AREA)
-                dst = os.path.join(out, debian_photo_name(pkg, m))
-                cv2.imwrite(dst, im)
-                with open(dst, "rb") as fh:
-                    digest = hashlib.sha256(fh.read()).hexdigest()
-                manifest.append(f"{digest}  {os.path.basename(dst)}  {deb}:{m}")
-            os.remove(os.path.join(tmp, deb))
+        for name in sets:
+            members, sums_path = DEBIAN_SETS[name]
+            writing = write_sums and name == photo_set  # earlier sets are always checked
+            sums = {} if writing else read_debian_sums(sums_path)
+            new_sums = []
+            for pkg, listed in members.items():
+                spec = f"{pkg}={DEBIAN_VERSIONS[pkg]}"
+                got = subprocess.run(["apt-get", "download", spec], cwd=tmp,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                if got.returncode != 0:
+                    raise RuntimeError(f"apt-get download {spec} failed (is that version still "
+                                       f"in the archive?): {got.stderr.strip()}")
+                deb = next(f for f in os.listdir(tmp)
+                           if f.startswith(pkg + "_") and f.endswith(".deb"))
+                root = os.path.join(tmp, pkg)
+                subprocess.run(["dpkg-deb", "-x", os.path.join(tmp, deb), root], check=True)
+                for m in listed:
+                    try:
+                        raw = read_member(root, m)
+                    except FileNotFoundError as e:
+                        raise FileNotFoundError(f"{m} in {deb}") from e
+                    digest = hashlib.sha256(raw).hexdigest()
+                    key = f"{pkg}/{m}"
+                    if writing:
+                        new_sums.append(f"{digest}  {key}")
+                    elif sums.get(key) != digest:
+                        raise RuntimeError(f"{key} in {deb}: sha256 {digest}, expected "
+                                           f"{sums.get(key)} ({sums_path})")
+                    im = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+                    if im is None:
+                        raise ValueError(f"{m} in {deb} does not decode")
+                    f = max(im.shape[:2]) / PHOTO_MAX_SIDE
+                    if f > 1:
+                        im = cv2.resize(im, (round(im.shape[1] / f), round(im.shape[0] / f)),
+                                        interpolation=cv2.INTER_AREA)
+                    dst = os.path.join(out, debian_photo_name(pkg, m))
+                    cv2.imwrite(dst, im)
+                    with open(dst, "rb") as fh:
+                        digest = hashlib.sha256(fh.read()).hexdigest()
+                    manifest.append(f"{digest}  {os.path.basename(dst)}  {deb}:{m}")
+                os.remove(os.path.join(tmp, deb))
+                subprocess.run(["rm", "-rf", root], check=True)
+            if writing:
+                with open(sums_path, "w") as fh:
+                    fh.write("\n".join(new_sums) + "\n")
+                print(f"wrote {sums_path}")
     with open(os.path.join(out, "MANIFEST"), "w") as fh:
         fh.write("\n".join(manifest) + "\n")
-    if write_sums:
-        with open(DEBIAN_SUMS, "w") as fh:
-            fh.write("\n".join(new_sums) + "\n")
-        print(f"wrote {DEBIAN_SUMS}")
     print(f"{len(manifest)} photos in {out}")
 
 
 def train_photos(root: str = DATA_ROOT, photo_set: str = "v1") -> list[str]:
-    """v1: shared/data/train (minus HOLDOUT) + scikit-image photos (39); v2: v1 + DEBIAN_PHOTOS."""
+    """v1: shared/data/train (minus HOLDOUT) + scikit-image photos (39); v2: v1 + DEBIAN_PHOTOS
+    (70); v3: v2 + DEBIAN_PHOTOS_V3 less VAL_UNSEEN (142)."""
     if photo_set not in PHOTO_SETS:
         raise ValueError(f"photo set {photo_set!r} is not one of {PHOTO_SETS}")
     files = []
@@ -190,10 +338,21 @@ def train_photos(root: str = DATA_ROOT, photo_set: str = "v1") -> list[str]:
             if os.path.splitext(f)[1].lower() in (".jpg", ".jpeg", ".png"):
                 files.append(f)
     files += [os.path.join(skimage_dir(), f) for f in SKIMAGE_PHOTOS]
-    if photo_set == "v2":
-        files += debian_photos()
+    for name in DEBIAN_SETS:
+        if PHOTO_SETS.index(name) <= PHOTO_SETS.index(photo_set):
+            files += debian_photos(photo_set=name, exclude=VAL_UNSEEN)
     assert not any("/dev/" in f for f in files)
     return files
+
+
+def val_photos(kind: str = "v1") -> list[str]:
+    """Validation photos: "v1" (training photos of every set; new warps of them) or "unseen"
+    (VAL_UNSEEN, never trained on)."""
+    if kind == "unseen":
+        return debian_photos(photo_set="unseen")
+    if kind != "v1":
+        raise ValueError(f"validation photos {kind!r} are not v1 or unseen")
+    return train_photos(photo_set="v1")
 
 
 def holdout_photos(root: str = DATA_ROOT) -> list[str]:
@@ -429,10 +588,12 @@ ARRAY_KEYS = ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "gt_matc
 VAL_SEED_OFFSET = 1_000_003  # train.py --seed S validates on pairs of data seed S + this
 
 
-def val_cache(n: int, val_seed: int) -> str:
-    """Shard dir of validation pairs (photo set v1), named after the training seed they belong
-    to: seed 1's (val seed 1000004) at n = 512 are /work/.cache/pairs/n512_s1_val."""
-    return f"/work/.cache/pairs/n{n}_s{val_seed - VAL_SEED_OFFSET}_val"
+def val_cache(n: int, val_seed: int, kind: str = "v1") -> str:
+    """Shard dir of validation pairs (photo set v1, or VAL_UNSEEN's photos), named after the
+    training seed they belong to: seed 1's (val seed 1000004) at n = 512 are
+    /work/.cache/pairs/n512_s1_val (n512_s1_val_unseen)."""
+    return f"/work/.cache/pairs/n{n}_s{val_seed - VAL_SEED_OFFSET}_val" + (
+        "_unseen" if kind == "unseen" else "")
 
 
 def shard_path(cache: str, s: int) -> str:
@@ -487,17 +648,20 @@ def main() -> None:
     g.add_argument("--shards", default="0:8")
     g.add_argument("--jobs", type=int, default=1, help="processes, one shard each at a time")
     g.add_argument("--photos", choices=PHOTO_SETS, default="v1", help="training photo set")
-    f = sub.add_parser("photos", help="fetch the Debian photos of set v2 (apt-get download)")
+    f = sub.add_parser("photos", help="fetch the Debian photos of a set (apt-get download)")
     f.add_argument("--out", default=PHOTO_DIR)
+    f.add_argument("--set", default="v2", choices=list(DEBIAN_SETS),
+                   help="v2: set v2's photos; v3: set v2's and v3's")
     f.add_argument("--write-sums", action="store_true",
-                   help=f"write {os.path.basename(DEBIAN_SUMS)} instead of checking against it")
+                   help="write --set's photos_vN.sha256 instead of checking against it (the "
+                   "sets before it are still checked)")
     v = sub.add_parser("show", help="draw a few pairs with GT matches to a PNG")
     v.add_argument("--out", default="/tmp/pairs.png")
     v.add_argument("--n", type=int, default=512)
     v.add_argument("--count", type=int, default=4)
     args = ap.parse_args()
     if args.cmd == "photos":
-        fetch_debian_photos(args.out, args.write_sums)
+        fetch_debian_photos(args.out, args.set, args.write_sums)
         return
     photos = train_photos(photo_set=getattr(args, "photos", "v1"))
     if args.cmd == "gen":

@@ -176,7 +176,8 @@ class Predictor(nn.Module):
         y = x
         for unit in self.cn:
             y = unit(y)
-        return torch.sigmoid(y + self.shortcut(x)).squeeze(-1)
+        # float: under bf16 autocast (training) a bf16 sigmoid would cap -log(1 - g) near 5.5
+        return torch.sigmoid((y + self.shortcut(x)).float()).squeeze(-1)
 
 
 def normalize_keypoints(kpts: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
@@ -274,6 +275,11 @@ class MKACALayer(nn.Module):
         return self.refine(fm, fm)
 
 
+# Differentiate only the last this many Sinkhorn iterations when training (0: all of them).
+# train.py --sinkhorn-grad-iters sets it; inference never has z.requires_grad.
+SINKHORN_GRAD_ITERS = 0
+
+
 def log_sinkhorn(z: torch.Tensor, iters: int) -> torch.Tensor:
     """Log-domain Sinkhorn with SuperGlue marginals on the (M+1) x (N+1) matrix z (B, M+1, N+1)."""
     b, m1, n1 = z.shape
@@ -285,7 +291,15 @@ def log_sinkhorn(z: torch.Tensor, iters: int) -> torch.Tensor:
     log_nu = torch.cat([norm.expand(n), ms.log()[None] + norm]).expand(b, -1)
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
-    for _ in range(iters):
+    # Training only (SINKHORN_GRAD_ITERS): the first iterations run without autograd, the last
+    # ones are differentiated. The forward values are the same ops in the same order either way.
+    free = max(0, iters - SINKHORN_GRAD_ITERS) if SINKHORN_GRAD_ITERS and z.requires_grad else 0
+    with torch.no_grad():
+        zd = z.detach()
+        for _ in range(free):
+            u = log_mu - torch.logsumexp(zd + v[:, None, :], dim=2)
+            v = log_nu - torch.logsumexp(zd + u[:, :, None], dim=1)
+    for _ in range(iters - free):
         u = log_mu - torch.logsumexp(z + v[:, None, :], dim=2)
         v = log_nu - torch.logsumexp(z + u[:, :, None], dim=1)
     return z + u[:, :, None] + v[:, None, :] - norm
@@ -404,7 +418,7 @@ def optimal_matching(md0: torch.Tensor, md1: torch.Tensor, bin_score: torch.Tens
         torch.cat([s, bin_score.expand(b, m, 1)], dim=2),
         bin_score.expand(b, 1, n + 1),
     ], dim=1)
-    return log_sinkhorn(z, iters)
+    return log_sinkhorn(z.float(), iters)  # float: under bf16 autocast the einsum is bf16
 
 
 def extract_matches(log_p: torch.Tensor, threshold: float) -> dict:

@@ -51,8 +51,8 @@ def load_candidate(spec: str) -> MaKeGNN:
     return load_any(spec).eval()
 
 
-def val_pairs(cache: str, seed: int, count: int, n: int) -> list[dict]:
-    photos = D.train_photos()
+def val_pairs(cache: str, seed: int, count: int, n: int, kind: str = "v1") -> list[dict]:
+    photos = D.val_photos(kind)
     out: list[dict] = []
     for s in range((count + D.SHARD - 1) // D.SHARD):
         sh = D.load_shard(cache, s, seed, n, photos)
@@ -100,6 +100,8 @@ def main() -> None:
                     "for --n and --val-seed, data.val_cache)")
     ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET)
     ap.add_argument("--val-pairs", type=int, default=128)
+    ap.add_argument("--val-photos", choices=["v1", "unseen"], default="v1",
+                    help="pairs of the training photos of set v1 or of data.VAL_UNSEEN's")
     ap.add_argument("--n", type=int, default=512)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sweep", default="0.2", help="match thresholds to score at (one forward "
@@ -108,6 +110,10 @@ def main() -> None:
                     help="also score each candidate with its dustbin score set to each value (the "
                     "network's output does not depend on it: one forward pass, then Sinkhorn per "
                     "value); the pick rule below chooses one, which --write uses")
+    ap.add_argument("--rp", action="store_true",
+                    help="also report each candidate's recall at the ratio test's precision over "
+                    "train.RP_THRESHOLDS (0.02-0.80) and the threshold that reaches it (what "
+                    "train.py --select r_at_p selects by), from the same forward passes")
     ap.add_argument("--write", default=None, metavar="LABEL=OUT")
     ap.add_argument("--name", default="makegnn-rootsift")
     ap.add_argument("--version", default=None, help="version metadata of --write")
@@ -116,12 +122,13 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.cache is None:
-        args.cache = D.val_cache(args.n, args.val_seed)
-    pairs = val_pairs(args.cache, args.val_seed, args.val_pairs, args.n)
+        args.cache = D.val_cache(args.n, args.val_seed, args.val_photos)
+    pairs = val_pairs(args.cache, args.val_seed, args.val_pairs, args.n, args.val_photos)
     k = max(1, round(args.n * 128 / 1000))
     base = T.ratio_test_val(pairs)
     bp, br = base["val_ratio_precision"], base["val_ratio_recall"]
-    print(f"{len(pairs)} validation pairs (seed {args.val_seed}), n={args.n}, k={k}")
+    print(f"{len(pairs)} validation pairs (seed {args.val_seed}, photos {args.val_photos}), "
+          f"n={args.n}, k={k}")
     print("| candidate | precision | recall | P x R | matches/pair | dominates ratio test |")
     print("|---|---|---|---|---|---|")
     print(f"| NN + ratio 0.8 | {bp:.3f} | {br:.3f} | {bp * br:.3f} | - | - |")
@@ -131,11 +138,21 @@ def main() -> None:
         model = load_candidate(spec)
         models[label] = model
         thresholds = [float(x) for x in args.sweep.split(",")]
-        for t, r in T.validate_sweep(model, pairs, k, 100, thresholds).items():
+        extra_t = T.RP_THRESHOLDS if args.rp else []
+        sweep = T.validate_sweep(model, pairs, k, 100, sorted({*thresholds, *extra_t}))
+        for t in thresholds:
+            r = sweep[t]
             p, rc = r["val_precision"], r["val_recall"]
             name = label if thresholds == [0.2] else f"{label} @ {t:g}"
             print(f"| {name} | {p:.3f} | {rc:.3f} | {p * rc:.3f} | {r['val_matches']:.0f} | "
                   f"{'yes' if p > bp and rc > br else 'no'} |", flush=True)
+        if args.rp:
+            rc, t = T.recall_at_precision(sweep, bp)
+            where = f"@ {t:g}" if t is not None else "(no threshold reaches it)"
+            print(f"| {label}: recall at the ratio test's precision {where} | "
+                  f"{sweep[t]['val_precision'] if t is not None else 0:.3f} | {rc:.3f} | - | "
+                  f"{sweep[t]['val_matches'] if t is not None else 0:.0f} | "
+                  f"{'yes' if rc > br else 'no'} |", flush=True)
         if args.dustbin:
             proj = projected(model, pairs, k)
             rows = []

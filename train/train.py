@@ -34,6 +34,7 @@ cv2.setNumThreads(1)
 import data as D  # noqa: E402
 from eval import nn_match  # noqa: E402
 from export import save_model  # noqa: E402
+import model as model_module  # noqa: E402
 from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 EPS = 1e-6
@@ -215,6 +216,30 @@ def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int,
     return validate_sweep(model, pairs, k, sinkhorn_iters, [threshold])[threshold]
 
 
+RP_THRESHOLDS = [round(0.02 + 0.01 * i, 2) for i in range(79)]  # 0.02 ... 0.80
+
+
+def recall_at_precision(sweep: dict, precision: float) -> tuple[float, float | None]:
+    """(the highest recall of a threshold whose precision is >= precision, that threshold), or
+    (0.0, None): where a threshold curve crosses the ratio test's precision, whatever its
+    calibration. Ties in recall go to the lower threshold."""
+    best, at = 0.0, None
+    for t in sorted(sweep):
+        r = sweep[t]
+        if r["val_precision"] >= precision and r["val_recall"] > best:
+            best, at = r["val_recall"], t
+    return best, at
+
+
+def validate_rp(model, pairs: list[dict], k: int, sinkhorn_iters: int, ratio_precision: float,
+                threshold: float = DEFAULT_THRESHOLD) -> dict:
+    """``validate`` at ``threshold`` plus the recall at the ratio test's precision over
+    RP_THRESHOLDS (val_r_at_p, val_r_at_p_threshold), from the same forward passes."""
+    sweep = validate_sweep(model, pairs, k, sinkhorn_iters, sorted({threshold, *RP_THRESHOLDS}))
+    r, t = recall_at_precision(sweep, ratio_precision)
+    return {**sweep[threshold], "val_r_at_p": r, "val_r_at_p_threshold": t}
+
+
 def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
     """NN + ratio test on the validation pairs, counted as ``validate`` counts the model (both
     directions, predictions on ignored points left out): the baseline the model has to beat on
@@ -292,14 +317,20 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--lr-min-ratio", type=float, default=0.1)
     ap.add_argument("--sinkhorn-iters", type=int, default=100)
+    ap.add_argument("--sinkhorn-grad-iters", type=int, default=0, metavar="T",
+                    help="differentiate only the last T Sinkhorn iterations (0: all); the forward "
+                    "is unchanged, the gradient nearly so once Sinkhorn has converged")
+    ap.add_argument("--amp", choices=["none", "bf16"], default="none",
+                    help="bf16 autocast for the training forward (Sinkhorn stays f32); "
+                    "validation, BatchNorm estimation and exports are f32")
     ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and sampler seed")
     ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v1",
-                    help="training photo set (data.py): v2 adds the Debian photos")
+                    help="training photo set (data.py): v2 and v3 add Debian photos")
     ap.add_argument("--val-seed", type=int, default=None,
                     help="data seed of the validation pairs (default seed + 1000003); they are "
                     "always made from photo set v1, so validations of runs on either set compare")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "/work/.cache/pairs/n{n}_s{seed}, with _p2 for photo set v2)")
+                    "/work/.cache/pairs/n{n}_s{seed}, with _p2 / _p3 for photo sets v2 / v3)")
     ap.add_argument("--init-shards", type=int, default=8)
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
     ap.add_argument("--log-every", type=int, default=25)
@@ -314,6 +345,13 @@ def main() -> None:
     ap.add_argument("--bn-pairs", type=int, default=64)
     ap.add_argument("--val-every", type=int, default=250, help="eval-mode validation period")
     ap.add_argument("--val-pairs", type=int, default=32)
+    ap.add_argument("--val-photos", choices=["v1", "unseen"], default="v1",
+                    help="validation pairs from the training photos of set v1 (new warps) or "
+                    "from data.VAL_UNSEEN's photos, never trained on")
+    ap.add_argument("--select", choices=["pr", "r_at_p"], default="pr",
+                    help="best*.safetensors by validation precision x recall at the default "
+                    "threshold (pr) or by the recall at the ratio test's validation precision over "
+                    "a threshold sweep (r_at_p: a calibration-free comparison with the baseline)")
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
@@ -323,9 +361,10 @@ def main() -> None:
     global DEVICE
     DEVICE = torch.device(args.device)
     torch.set_num_threads(args.threads)
+    model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
     if args.cache is None:
         args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}" + (
-            "_p2" if args.photos == "v2" else "")
+            "" if args.photos == "v1" else f"_p{args.photos[1:]}")
     if args.export is None:
         args.export = os.path.join(args.out, "latest.safetensors")
     k = args.k if args.k is not None else max(1, round(args.n * 128 / 1000))
@@ -380,32 +419,42 @@ def main() -> None:
     pool = Pool(args, photos)
     # other pairs of the training photos (set v1)
     val_seed = args.seed + D.VAL_SEED_OFFSET if args.val_seed is None else args.val_seed
-    val_cache = D.val_cache(args.n, val_seed)
-    val_photos = D.train_photos(photo_set="v1")
+    val_cache = D.val_cache(args.n, val_seed, args.val_photos)
+    val_photos = D.val_photos(args.val_photos)
     val_pairs: list[dict] = []
     for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
         sh = D.load_shard(val_cache, s, val_seed, args.n, val_photos)
         val_pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
     val_pairs = val_pairs[: args.val_pairs]
     best_path = os.path.join(args.out, "best.safetensors")
-    best = max([r["val_precision"] * r["val_recall"] for r in log if "val_precision" in r],
-               default=-1.0)
     best_ema_path = os.path.join(args.out, "best_ema.safetensors")
-    best_ema = max([r["ema_val_precision"] * r["ema_val_recall"] for r in log
-                    if "ema_val_precision" in r], default=-1.0)
     print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
           flush=True)
     baseline = ratio_test_val(val_pairs)
     with open(os.path.join(args.out, "val_baseline.json"), "w") as f:
         json.dump(baseline, f)
     print(" ".join(f"{kk}={v:.4f}" for kk, v in baseline.items()), flush=True)
+
+    def val(m) -> dict:
+        if args.select == "r_at_p":
+            return validate_rp(m, val_pairs, k, args.sinkhorn_iters,
+                               baseline["val_ratio_precision"])
+        return validate(m, val_pairs, k, args.sinkhorn_iters)
+
+    def score(row: dict, prefix: str = "") -> float:
+        if args.select == "r_at_p":
+            return row.get(f"{prefix}val_r_at_p", -1.0)
+        return row[f"{prefix}val_precision"] * row[f"{prefix}val_recall"]
+
+    best = max([score(r) for r in log if "val_precision" in r], default=-1.0)
+    best_ema = max([score(r, "ema_") for r in log if "ema_val_precision" in r], default=-1.0)
     bn_frozen = 0 <= args.freeze_bn_at <= step
     if args.init_from is not None and step == 0:
         # the starting point's validation: best.safetensors is written only when a later
         # validation beats it
         row = {"step": 0, "init_from": args.init_from, "base_steps": base_steps,
-               **validate(model, val_pairs, k, args.sinkhorn_iters), "time": time.time()}
-        best = row["val_precision"] * row["val_recall"]
+               **val(model), "time": time.time()}
+        best = score(row)
         best_ema = max(best_ema, best)  # the average starts at these weights
         log.append(row)
         with open(log_path, "a") as f:
@@ -434,8 +483,9 @@ def main() -> None:
         for g in opt.param_groups:
             g["lr"] = lr_at(args, step)
         t0 = time.time()
-        out = model(batch, k=k, sinkhorn_iters=args.sinkhorn_iters)
-        loss, parts = compute_loss(out, batch)
+        with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+            out = model(batch, k=k, sinkhorn_iters=args.sinkhorn_iters)
+            loss, parts = compute_loss(out, batch)
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
             loss.backward()
@@ -469,18 +519,15 @@ def main() -> None:
                    "pairs": len(pool), "skipped": acc["skipped"], "bn_frozen": bn_frozen,
                    "time": time.time()}
             if step % args.val_every == 0 or step == args.steps:
-                row.update(validate(model, val_pairs, k, args.sinkhorn_iters))
-                score = row["val_precision"] * row["val_recall"]
-                if score > best:
-                    best = score
+                row.update(val(model))
+                if score(row) > best:
+                    best = score(row)
                     export_snapshot(best_path, model, args.name, base_steps + step)
                 if ema is not None:
                     averaged = ema.copy_of(model)
-                    row.update({f"ema_{kk}": v for kk, v in
-                                validate(averaged, val_pairs, k, args.sinkhorn_iters).items()})
-                    score = row["ema_val_precision"] * row["ema_val_recall"]
-                    if score > best_ema:
-                        best_ema = score
+                    row.update({f"ema_{kk}": v for kk, v in val(averaged).items()})
+                    if score(row, "ema_") > best_ema:
+                        best_ema = score(row, "ema_")
                         export_snapshot(best_ema_path, averaged, args.name, base_steps + step)
             log.append(row)
             with open(log_path, "a") as f:
