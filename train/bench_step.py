@@ -20,6 +20,7 @@ import statistics
 import sys
 import time
 
+import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -46,7 +47,9 @@ def main() -> None:
     need = args.batch * args.reps
     pairs: list[dict] = []
     for s in range((need + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(args.cache, s, None, args.n, None)
+        sh = np.load(D.shard_path(args.cache, s))  # as made, whatever its seed
+        if int(sh["meta"][1]) != args.n:
+            raise SystemExit(f"{args.cache} holds n = {int(sh['meta'][1])} pairs, not {args.n}")
         pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
     opt = torch.optim.Adam(model.parameters(), lr=0.0)
     variants = [("f32", 0)] + [(amp, int(t)) for amp in ("f32", "bf16")
