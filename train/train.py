@@ -328,7 +328,8 @@ def main() -> None:
                     help="training photo set (data.py): v2 and v3 add Debian photos")
     ap.add_argument("--val-seed", type=int, default=None,
                     help="data seed of the validation pairs (default seed + 1000003); they are "
-                    "always made from photo set v1, so validations of runs on either set compare")
+                    "made from photo set v1 (or the unseen photos, --val-photos) whatever the "
+                    "training set, so validations of runs on different sets compare")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
                     "/work/.cache/pairs/n{n}_s{seed}, with _p2 / _p3 for photo sets v2 / v3)")
     ap.add_argument("--init-shards", type=int, default=8)
@@ -417,7 +418,7 @@ def main() -> None:
             ema.state = {kk: v.to(DEVICE) for kk, v in ck["ema"].items()}
     photos = D.train_photos(photo_set=args.photos)
     pool = Pool(args, photos)
-    # other pairs of the training photos (set v1)
+    # validation pairs: new warps of set v1's photos, or of data.VAL_UNSEEN's (--val-photos)
     val_seed = args.seed + D.VAL_SEED_OFFSET if args.val_seed is None else args.val_seed
     val_cache = D.val_cache(args.n, val_seed, args.val_photos)
     val_photos = D.val_photos(args.val_photos)
