@@ -388,7 +388,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", action="append", default=[], help="[LABEL=]PATH, repeatable")
     ap.add_argument("--md", default="eval.md")
-    ap.add_argument("--plot", default="eval.png")
+    ap.add_argument("--plot", default=None, help="the plot (default: --md's path with .png)")
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--holdout-pairs", type=int, default=100)
     ap.add_argument("--sets", default="holdout,graf,tum")
@@ -436,6 +436,8 @@ def main() -> None:
     header = (f"# Matching evaluation\n\n{args.n} RootSIFT keypoints per image; BCAS ratio "
               f"{args.ratio:.4f}; match threshold {args.threshold}. weights: "
               f"{', '.join(args.weights) or 'none'}\n\n")
+    if args.plot is None:
+        args.plot = os.path.splitext(args.md)[0] + ".png"
     with open(args.md, "w") as f:
         f.write(header + table + "\n")
     plot(res, args.plot)
