@@ -176,6 +176,11 @@ def debian_photo_name(pkg: str, member: str) -> str:
     return f"{pkg}__{stem}.png"
 
 
+def debian_sets_of(photo_set: str) -> list[str]:
+    """The DEBIAN_SETS a photo set includes: none for v1, v2 for v2, v2 and v3 for v3."""
+    return [s for s in DEBIAN_SETS if PHOTO_SETS.index(s) <= PHOTO_SETS.index(photo_set)]
+
+
 def debian_photos(photo_dir: str = PHOTO_DIR, photo_set: str = "v2",
                   exclude: dict[str, list[str]] | None = None) -> list[str]:
     """The fetched Debian photos set photo_set adds (v2's or v3's; "unseen": VAL_UNSEEN), in
@@ -269,7 +274,7 @@ def fetch_debian_photos(out: str, photo_set: str = "v2", write_sums: bool = Fals
     import subprocess
     import tempfile
 
-    sets = [s for s in DEBIAN_SETS if PHOTO_SETS.index(s) <= PHOTO_SETS.index(photo_set)]
+    sets = debian_sets_of(photo_set)
     os.makedirs(out, exist_ok=True)
     manifest = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -338,9 +343,8 @@ def train_photos(root: str = DATA_ROOT, photo_set: str = "v1") -> list[str]:
             if os.path.splitext(f)[1].lower() in (".jpg", ".jpeg", ".png"):
                 files.append(f)
     files += [os.path.join(skimage_dir(), f) for f in SKIMAGE_PHOTOS]
-    for name in DEBIAN_SETS:
-        if PHOTO_SETS.index(name) <= PHOTO_SETS.index(photo_set):
-            files += debian_photos(photo_set=name, exclude=VAL_UNSEEN)
+    for name in debian_sets_of(photo_set):
+        files += debian_photos(photo_set=name, exclude=VAL_UNSEEN)
     assert not any("/dev/" in f for f in files)
     return files
 
