@@ -39,6 +39,9 @@ from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 DEV = os.path.join(D.DATA_ROOT, "dev")
 # every AUC is reported per estimator: result key -> OpenCV method
 ESTIMATORS = [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]
+# bands (px, symmetric reprojection error) the wrong matches of a homography set are counted in:
+# near misses (3-10 px) pass a 3 px RANSAC as inliers more easily than far outliers
+WRONG_BANDS = [D.MATCH_PX, 5.0, 10.0, 30.0, np.inf]
 
 
 # ----------------------------------------------------------------------------- models / matchers
@@ -187,7 +190,9 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
         err = np.maximum(np.linalg.norm(a - p1, axis=1), np.linalg.norm(b - p0, axis=1))
         correct = err < D.MATCH_PX
     else:
+        err = np.zeros(0)
         correct = np.zeros(0, bool)
+    wrong_bands = np.histogram(err[~correct], WRONG_BANDS)[0]
     gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
                             np.ones(len(k0), bool), np.ones(len(k1), bool))
     n_gt = int((gt0 >= 0).sum())
@@ -206,7 +211,8 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
                 cerr = float(np.linalg.norm(a - b, axis=1).mean())
         errs[key] = cerr
     return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
-            "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)), **errs}
+            "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)),
+            "correct": int(correct.sum()), "wrong_bands": wrong_bands, **errs}
 
 
 def to_norm(p, K):
@@ -322,6 +328,25 @@ def summarise(res):
     return "\n".join(lines)
 
 
+def error_bands(res) -> str:
+    """Homography sets: correct and wrong matches per pair, the wrong ones by reprojection error
+    (WRONG_BANDS), and the share of pairs each estimator gets within 1 and 3 px mean corner
+    error: what the AUC@3px differences are made of."""
+    lines = ["| set | method | correct / pair | wrong / pair: 3-5 px | 5-10 px | 10-30 px | >= 30 px "
+             "| pairs < 1 / < 3 px (RANSAC) | pairs < 1 / < 3 px (USAC-MAGSAC) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for (s, m), r in res.items():
+        if r["kind"] != "H":
+            continue
+        rows = r["rows"]
+        w = np.mean([x["wrong_bands"] for x in rows], 0)
+        est = " | ".join(" / ".join(f"{100 * np.mean([x[key] < t for x in rows]):.0f}%"
+                                    for t in (1, 3)) for key, _ in ESTIMATORS)
+        lines.append(f"| {s} | {m} | {np.mean([x['correct'] for x in rows]):.1f} | "
+                     + " | ".join(f"{v:.1f}" for v in w) + f" | {est} |")
+    return "\n".join(lines)
+
+
 def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0) -> str:
     """Model minus baseline on the same pairs, with 95% paired-bootstrap intervals (pairs
     resampled with replacement, the same resample for both methods; percentile interval) for
@@ -428,6 +453,11 @@ def main() -> None:
     if swept:
         table += ("\n\nThe models at other match thresholds (same forward pass; the table above "
                   f"is at {args.threshold:g}):\n\n" + summarise(swept))
+    bands = error_bands({**res, **swept})
+    if bands.count("\n") > 1:
+        table += ("\n\nCorrect and wrong matches per pair, the wrong ones by reprojection error, "
+                  "and the share of pairs within 1 / 3 px mean corner error (homography sets):"
+                  "\n\n" + bands)
     deltas = paired_deltas(res, swept)
     if deltas.count("\n") > 1:
         table += ("\n\nModel minus baseline on the same pairs (percentage points), 95% paired "
