@@ -115,6 +115,43 @@ DEBIAN_PHOTOS_V3 = {
     "python3-sklearn": [f"usr/lib/python3/dist-packages/sklearn/datasets/images/{f}.jpg"
                         for f in ["china", "flower"]],
 }
+
+
+def _gcompris(bundle: str, folder: str, names: list[str], suffix: str = ".webp") -> list[str]:
+    """Members of GCompris' resource bundle BUNDLE.rcc: /gcompris/src/activities/FOLDER/NAME +
+    SUFFIX."""
+    return [f"usr/share/gcompris-qt/rcc/{bundle}.rcc:/gcompris/src/activities/{folder}/{n}{suffix}"
+            for n in names]
+
+
+# Photo set "v4" (session 10) adds 68 more real photographs from two of set v3's packages (the
+# survey of session 10, train/README.md): GCompris' animal photos (erase, explore_farm_animals,
+# explore_world_animals), its "details" landmark photos, underwater scenes (clickgame), two more
+# pyramids and a music scene, and five Tux Paint photos. Weaker texture than set v3's on the whole
+# (soft backgrounds); drawings, cut-outs, paintings and mostly flat or blurred photos are left out.
+DEBIAN_PHOTOS_V4 = {
+    "gcompris-qt-data":
+        _gcompris("clickgame", "clickgame/resource", ["sea1", "sea2", "sea3", "sea4", "sea6"])
+        + _gcompris("details", "details/resource/image", [
+            "EgeskovSlotSpejling", "GizahPyramids", "EilanDonanCastle", "Chenonceau", "NDP",
+            "Nagoya", "TajMahal", "Neuschwanstein", "OperaSidney"], "_background.webp")
+        + _gcompris("erase", "erase/resource", [
+            "gorilla", "pika", "calf", "penguin", "nubian_ibex", "camels", "macaque", "swans",
+            "long_nosed_monkey", "chamaeleon", "flying_fox", "gibbon", "rhinoceros", "crab",
+            "goat", "toucan", "gosling", "alpaca", "cheetah", "butterfly", "meerkats", "kitten",
+            "red_panda", "squirrel", "spoonbills"])
+        + _gcompris("explore_farm_animals", "explore_farm_animals/resource/animals",
+                    ["dog", "cow", "chicken", "horse", "sheep", "pig"])
+        + _gcompris("explore_monuments", "explore_monuments/resource/egypt",
+                    ["meidumPyramid", "bentPyramid"])
+        + _gcompris("explore_world_animals", "explore_world_animals/resource/animals", [
+            "crocodile", "giraffe", "koala", "bison", "dragon", "jaguar", "hedgehog", "kangaroo",
+            "narwhal", "moose", "panda", "chameleon", "lemur", "polar_bear", "scarlet_macaw"])
+        + _gcompris("explore_world_music", "explore_world_music/resource/music", ["ireland"]),
+    "tuxpaint-data": [f"usr/share/tuxpaint/templates/{f}.jpg" for f in [
+        "mossy_bark", "spiders_web", "sun_behind_clouds", "sun_behind_leaves"]]
+    + ["usr/share/tuxpaint/starters/reef-back.png"],
+}
 # The exact package versions set v2 was built from (bookworm; session 5), fetched pinned, and the
 # sha256 of every listed member as packaged (train/photos_v2.sha256): a later fetch that would
 # train on other pixels fails instead of silently changing the data.
@@ -150,9 +187,10 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 DEBIAN_SUMS = os.path.join(_HERE, "photos_v2.sha256")
 # the Debian photos each set adds, and the file holding the sha256 of its members as packaged
 DEBIAN_SETS = {"v2": (DEBIAN_PHOTOS, DEBIAN_SUMS),
-               "v3": (DEBIAN_PHOTOS_V3, os.path.join(_HERE, "photos_v3.sha256"))}
+               "v3": (DEBIAN_PHOTOS_V3, os.path.join(_HERE, "photos_v3.sha256")),
+               "v4": (DEBIAN_PHOTOS_V4, os.path.join(_HERE, "photos_v4.sha256"))}
 PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", "/work/.cache/photos")
-PHOTO_SETS = ("v1", "v2", "v3")
+PHOTO_SETS = ("v1", "v2", "v3", "v4")
 PHOTO_MAX_SIDE = 1600  # fetched photos are downscaled (INTER_AREA) so that the long side <= this
 
 WIDTH, HEIGHT = 640, 480
@@ -177,13 +215,14 @@ def debian_photo_name(pkg: str, member: str) -> str:
 
 
 def debian_sets_of(photo_set: str) -> list[str]:
-    """The DEBIAN_SETS a photo set includes: none for v1, v2 for v2, v2 and v3 for v3."""
+    """The DEBIAN_SETS a photo set includes: none for v1, v2 for v2, v2 and v3 for v3, v2-v4 for
+    v4."""
     return [s for s in DEBIAN_SETS if PHOTO_SETS.index(s) <= PHOTO_SETS.index(photo_set)]
 
 
 def debian_photos(photo_dir: str = PHOTO_DIR, photo_set: str = "v2",
                   exclude: dict[str, list[str]] | None = None) -> list[str]:
-    """The fetched Debian photos set photo_set adds (v2's or v3's; "unseen": VAL_UNSEEN), in
+    """The fetched Debian photos set photo_set adds (v2's, v3's or v4's; "unseen": VAL_UNSEEN), in
     list order, less those listed in exclude."""
     members = VAL_UNSEEN if photo_set == "unseen" else DEBIAN_SETS[photo_set][0]
     skip = {(pkg, m) for pkg, ms in (exclude or {}).items() for m in ms}
@@ -193,7 +232,8 @@ def debian_photos(photo_dir: str = PHOTO_DIR, photo_set: str = "v2",
     if missing:
         raise FileNotFoundError(f"{len(missing)} photos of set {photo_set} missing (first: "
                                 f"{missing[0]}): run `python train/data.py photos --set "
-                                f"{photo_set} --out {photo_dir}`")
+                                f"{'v4' if photo_set == 'unseen' else photo_set} --out "
+                                f"{photo_dir}`")
     return files
 
 
@@ -265,11 +305,11 @@ def read_debian_sums(path: str = DEBIAN_SUMS) -> dict[str, str]:
 
 
 def fetch_debian_photos(out: str, photo_set: str = "v2", write_sums: bool = False) -> None:
-    """The Debian photos of photo_set (v2: set v2's; v3: set v2's and v3's): apt-get download each
-    package at its DEBIAN_VERSIONS version, unpack it in a temporary directory, check every listed
-    member against the set's sums file (or, with write_sums, write that file), write the photos
-    downscaled to PHOTO_MAX_SIDE as PNG into out, with a manifest (sha256 of the PNG, package
-    file, member)."""
+    """The Debian photos of photo_set (v2: set v2's; v3: set v2's and v3's; v4: those of v2-v4):
+    apt-get download each package at its DEBIAN_VERSIONS version, unpack it in a temporary
+    directory, check every listed member against the set's sums file (or, with write_sums,
+    write that file), write the photos downscaled to PHOTO_MAX_SIDE as PNG into out, with a
+    manifest (sha256 of the PNG, package file, member)."""
     import hashlib
     import subprocess
     import tempfile
@@ -331,7 +371,7 @@ def fetch_debian_photos(out: str, photo_set: str = "v2", write_sums: bool = Fals
 
 def train_photos(root: str = DATA_ROOT, photo_set: str = "v1") -> list[str]:
     """v1: shared/data/train (minus HOLDOUT) + scikit-image photos (39); v2: v1 + DEBIAN_PHOTOS
-    (70); v3: v2 + DEBIAN_PHOTOS_V3 less VAL_UNSEEN (142)."""
+    (70); v3: v2 + DEBIAN_PHOTOS_V3 less VAL_UNSEEN (142); v4: v3 + DEBIAN_PHOTOS_V4 (210)."""
     if photo_set not in PHOTO_SETS:
         raise ValueError(f"photo set {photo_set!r} is not one of {PHOTO_SETS}")
     files = []
@@ -655,7 +695,7 @@ def main() -> None:
     f = sub.add_parser("photos", help="fetch the Debian photos of a set (apt-get download)")
     f.add_argument("--out", default=PHOTO_DIR)
     f.add_argument("--set", default="v2", choices=list(DEBIAN_SETS),
-                   help="v2: set v2's photos; v3: set v2's and v3's")
+                   help="v2: set v2's photos; v3: set v2's and v3's; v4: v2's, v3's and v4's")
     f.add_argument("--write-sums", action="store_true",
                    help="write --set's photos_vN.sha256 instead of checking against it (the "
                    "sets before it are still checked)")

@@ -325,13 +325,13 @@ def main() -> None:
                     "validation, BatchNorm estimation and exports are f32")
     ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and sampler seed")
     ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v1",
-                    help="training photo set (data.py): v2 and v3 add Debian photos")
+                    help="training photo set (data.py): v2-v4 add Debian photos")
     ap.add_argument("--val-seed", type=int, default=None,
                     help="data seed of the validation pairs (default seed + 1000003); they are "
                     "made from photo set v1 (or the unseen photos, --val-photos) whatever the "
                     "training set, so validations of runs on different sets compare")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "/work/.cache/pairs/n{n}_s{seed}, with _p2 / _p3 for photo sets v2 / v3)")
+                    "/work/.cache/pairs/n{n}_s{seed}, with _pN for photo set vN, v2-v4)")
     ap.add_argument("--init-shards", type=int, default=8)
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
     ap.add_argument("--log-every", type=int, default=25)
