@@ -197,6 +197,11 @@ WIDTH, HEIGHT = 640, 480
 SHARD = 16
 MATCH_PX = 3.0
 UNMATCHED_PX = 5.0
+TIE_PX_PER_DESC = 1e-3
+# Version of the training pairs: 2 = descriptor tie-break in the GT, clean photometric noise,
+# real-point counts stored (training slices padding away). Part of a shard's meta, so a cache of
+# another version is regenerated rather than mixed in.
+DATA_VERSION = 2
 
 
 def skimage_dir() -> str:
@@ -480,8 +485,14 @@ def photo_to_view(rng: np.random.Generator, shape: tuple[int, int], w: int, h: i
 
 # ----------------------------------------------------------------------------- photometric
 
-def photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
-    """Strong photometric augmentation of a BGR uint8 image; returns grey uint8."""
+def photometric(rng: np.random.Generator, img: np.ndarray, clean: bool = False) -> np.ndarray:
+    """Strong photometric augmentation of a BGR uint8 image; returns grey uint8.
+
+    ``clean`` (training pairs, DATA_VERSION 2) halves the Gaussian noise (sigma 0.5-6 instead of
+    1-12) and leaves out the salt-and-pepper speckle: both create extrema that repeat in neither
+    view and take top-n keypoint slots. The random draws are the same either way, so a pair's
+    geometry and other augmentations do not depend on ``clean``; eval.py's held-out warps keep
+    the full-strength noise."""
     x = img.astype(np.float32) / 255.0
     # colour shift: per-channel gain and offset
     x = x * rng.uniform(0.8, 1.2, 3)[None, None] + rng.uniform(-0.05, 0.05, 3)[None, None]
@@ -503,10 +514,13 @@ def photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
         ker /= max(ker.sum(), 1e-6)
         g = cv2.filter2D(g, -1, ker)
     if rng.uniform() < 0.7:  # gaussian noise
-        g = g + rng.normal(0, rng.uniform(1, 12), g.shape).astype(np.float32)
+        sigma = rng.uniform(1, 12) * (0.5 if clean else 1.0)
+        g = g + rng.normal(0, sigma, g.shape).astype(np.float32)
     if rng.uniform() < 0.2:  # salt and pepper / speckle
         m = rng.uniform(size=g.shape) < rng.uniform(0.001, 0.01)
-        g[m] = rng.choice([0.0, 255.0], size=int(m.sum()))
+        vals = rng.choice([0.0, 255.0], size=int(m.sum()))
+        if not clean:
+            g[m] = vals
     g = np.clip(g, 0, 255).astype(np.uint8)
     if rng.uniform() < 0.5:  # real JPEG artefacts
         q = int(rng.integers(15, 90))
@@ -548,10 +562,16 @@ def random_rootsift(rng: np.random.Generator, m: int) -> np.ndarray:
 
 def ground_truth(k0: np.ndarray, k1: np.ndarray, H: np.ndarray, size1: tuple[int, int],
                  size0: tuple[int, int], real0: np.ndarray, real1: np.ndarray,
-                 match_px: float = MATCH_PX, unmatched_px: float = UNMATCHED_PX):
+                 match_px: float = MATCH_PX, unmatched_px: float = UNMATCHED_PX,
+                 desc0: np.ndarray | None = None, desc1: np.ndarray | None = None):
     """GT by reprojection: mutual NN with symmetric error < match_px -> match; nearest > unmatched_px
     or projected outside the other image -> -1; else -2 (ignored). Padding rows are -1 and are
-    never candidates."""
+    never candidates.
+
+    With descriptors, ties in reprojection error are broken by descriptor distance (added as
+    TIE_PX_PER_DESC px per unit of L2 distance, at most ~2e-3 px): OpenCV emits orientation twins,
+    keypoints at the same position with equal response and different descriptors, and an index
+    tie-break pairs the wrong twins whenever the warp's rotation reorders their angles."""
     n0, n1 = len(k0), len(k1)
     gt0 = np.full(n0, -1, np.int64)
     gt1 = np.full(n1, -1, np.int64)
@@ -565,6 +585,12 @@ def ground_truth(k0: np.ndarray, k1: np.ndarray, H: np.ndarray, size1: tuple[int
     d01 = np.linalg.norm(a1[:, None] - b[None], axis=2)
     d10 = np.linalg.norm(a[:, None] - b0[None], axis=2)
     e = np.maximum(d01, d10)
+    if desc0 is not None and desc1 is not None:
+        da = desc0[i0].astype(np.float64)
+        db = desc1[i1].astype(np.float64)
+        dd = np.sqrt(np.maximum((da * da).sum(1)[:, None] + (db * db).sum(1)[None]
+                                - 2 * da @ db.T, 0))
+        e = e + TIE_PX_PER_DESC * dd
     e[~va] = np.inf
     e[:, ~vb] = np.inf
     nn0 = e.argmin(1)
@@ -601,7 +627,11 @@ def features_padded(rng, gray, n, pad: bool):
 
 
 def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, h: int = HEIGHT,
-              pad: bool = True) -> dict:
+              pad: bool = True, clean: bool = True) -> dict:
+    """Pair ``index`` of data seed ``seed``: a random view of a photo and a random homography of
+    it, augmented (``photometric``; ``clean`` for training pairs), SIFT -> RootSIFT top n per
+    image, GT by reprojection. ``pad`` appends random points up to n (shards need a fixed n);
+    nreal0/1 say how many rows are real, and training uses only those."""
     rng = np.random.default_rng([seed, index])
     photo = photos[int(rng.integers(len(photos)))]
     img = load_photo(photo)
@@ -612,21 +642,22 @@ def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, 
     if rng.uniform() < 0.5:  # swap the roles so both directions of the warp are seen
         im0, im1, H = im1, im0, np.linalg.inv(H)
         H = H / H[2, 2]
-    g0 = photometric(rng, im0)
-    g1 = photometric(rng, im1)
+    g0 = photometric(rng, im0, clean)
+    g1 = photometric(rng, im1, clean)
     k0, d0, s0, r0 = features_padded(rng, g0, n, pad)
     k1, d1, s1, r1 = features_padded(rng, g1, n, pad)
-    gt0, gt1 = ground_truth(k0, k1, H, (w, h), (w, h), r0, r1)
+    gt0, gt1 = ground_truth(k0, k1, H, (w, h), (w, h), r0, r1, desc0=d0, desc1=d1)
     size = np.array([w, h], np.float32)
     return {"kpts0": k0, "kpts1": k1, "size0": size, "size1": size.copy(), "desc0": d0,
             "desc1": d1, "scores0": s0, "scores1": s1, "gt_matches0": gt0, "gt_matches1": gt1,
-            "H": H.astype(np.float64), "photo": os.path.basename(photo), "img0": g0, "img1": g1}
+            "H": H.astype(np.float64), "photo": os.path.basename(photo), "img0": g0, "img1": g1,
+            "nreal0": np.int64(r0.sum()), "nreal1": np.int64(r1.sum())}
 
 
 # ----------------------------------------------------------------------------- shard cache
 
 ARRAY_KEYS = ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "gt_matches0",
-              "gt_matches1", "H"]
+              "gt_matches1", "H", "nreal0", "nreal1"]
 
 
 VAL_SEED_OFFSET = 1_000_003  # train.py --seed S validates on pairs of data seed S + this
@@ -656,9 +687,9 @@ def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str
             v = v.astype(np.int16)
         arr[k] = v
     arr["size"] = np.array([WIDTH, HEIGHT], np.float32)
-    arr["meta"] = np.array([seed, n, SHARD], np.int64)
+    arr["meta"] = np.array([seed, n, SHARD, DATA_VERSION], np.int64)
     path = shard_path(cache, s)
-    tmp = path + ".tmp.npz"
+    tmp = f"{path}.{os.getpid()}.tmp.npz"  # per process: two runs may share a cache
     np.savez(tmp, **arr)
     os.replace(tmp, path)
     return path
@@ -669,7 +700,7 @@ def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None =
     path = shard_path(cache, s)
     if os.path.exists(path):
         z = np.load(path)
-        if list(z["meta"]) == [seed, n, SHARD]:
+        if list(z["meta"]) == [seed, n, SHARD, DATA_VERSION]:
             return {k: z[k] for k in z.files}
     write_shard(cache, s, photos if photos is not None else train_photos(), seed, n)
     z = np.load(path)

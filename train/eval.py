@@ -127,7 +127,7 @@ def holdout_set(count: int, n: int, seed: int = 100) -> list[dict]:
     photos = D.holdout_photos()
     out = []
     for i in range(count):
-        p = D.make_pair(photos, i, seed, n, pad=False)
+        p = D.make_pair(photos, i, seed, n, pad=False, clean=False)
         out.append({"f0": {"kpts": p["kpts0"], "desc": p["desc0"], "scores": p["scores0"],
                            "size": (D.WIDTH, D.HEIGHT)},
                     "f1": {"kpts": p["kpts1"], "desc": p["desc1"], "scores": p["scores1"],
@@ -417,9 +417,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--holdout-pairs", type=int, default=100)
     ap.add_argument("--sets", default="holdout,graf,tum")
-    ap.add_argument("--ratio", type=float, default=128 / 1000,
-                    help="BCAS sampling ratio (training ratio by default; the service default "
-                    "is 128/2000 for 2000 keypoints)")
+    ap.add_argument("--ratio", type=float, default=128 / 2000,
+                    help="BCAS sampling ratio (default: the service's, 128/2000; at 1024 "
+                    "keypoints that samples 66 points, as training's 128/1000 does at 512)")
     ap.add_argument("--threshold", type=float, default=None,
                     help="match threshold (default: the weights files' `match_threshold`, which "
                     "must agree, else 0.2, as the service does)")

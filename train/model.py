@@ -97,6 +97,9 @@ class Attention(nn.Module):
     def __init__(self, dim: int, heads: int):
         super().__init__()
         self.heads = heads
+        # Diagnostics (train/diagnostics.py): a list here collects, per call, the mean over
+        # queries and heads of the attention entropy divided by log(keys) (1 = uniform).
+        self.record: list | None = None
         self.q = nn.Linear(dim, dim)
         self.k = nn.Linear(dim, dim)
         self.v = nn.Linear(dim, dim)
@@ -115,6 +118,11 @@ class Attention(nn.Module):
         v = v.view(b, m, h, d).transpose(1, 2)
         logits = torch.einsum("bhnd,bhmd->bhnm", q, k) / math.sqrt(d)
         prob = torch.softmax(logits, dim=-1)
+        if self.record is not None and m > 1:
+            with torch.no_grad():
+                pf = prob.float()
+                ent = -(pf * torch.log(pf.clamp_min(1e-30))).sum(-1)
+                self.record.append(float(ent.mean() / math.log(m)))
         out = torch.einsum("bhnm,bhmd->bhnd", prob, v)
         return self.merge(out.transpose(1, 2).reshape(b, n, dim))
 
@@ -208,12 +216,29 @@ def num_samples(n: int, ratio: float | None, k: int | None) -> int:
     return max(1, min(k, n))
 
 
-def sample_matchable(p: torch.Tensor, gamma: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+def nms_neighbours(p: torch.Tensor, radius: float) -> torch.Tensor | None:
+    """(n, n) bool: |p_i - p_j|^2 < radius^2 in float64, or None when radius is 0. Positions do
+    not change across BCAS layers, so a forward computes this once per image (small n only:
+    ``sample_matchable`` recomputes it in row chunks when given None with radius > 0)."""
+    if radius <= 0:
+        return None
+    p64 = p.detach().to(torch.float64)
+    dx = p64[:, None, 0] - p64[None, :, 0]
+    dy = p64[:, None, 1] - p64[None, :, 1]
+    return (dx * dx + dy * dy) < radius * radius
+
+
+NMS_PRECOMPUTE_MAX = 4096  # images up to this many points keep their (n, n) neighbour mask
+
+
+def sample_matchable(p: torch.Tensor, gamma: torch.Tensor, radius: float, k: int,
+                     neighbours: torch.Tensor | None = None) -> torch.Tensor:
     """Radius NMS + top-k with deterministic ties; always returns exactly k indices.
 
     p (n, 2) normalised coordinates, gamma (n,). A point survives iff no point ranked before it
     (higher gamma, ties to the lower index) lies strictly within ``radius`` (squared distances
     compared in float64). Survivors in rank order, then suppressed points in rank order.
+    ``neighbours``: ``nms_neighbours(p, radius)`` if already computed (same result).
     """
     n = p.shape[0]
     g = gamma.detach().to(torch.float64)
@@ -223,10 +248,13 @@ def sample_matchable(p: torch.Tensor, gamma: torch.Tensor, radius: float, k: int
     survive = torch.ones(n, dtype=torch.bool, device=p.device)
     if r2 > 0:
         for s in range(0, n, 1024):
-            ps = p64[s : s + 1024]
-            dx = ps[:, None, 0] - p64[None, :, 0]
-            dy = ps[:, None, 1] - p64[None, :, 1]
-            near = (dx * dx + dy * dy) < r2
+            if neighbours is not None:
+                near = neighbours[s : s + 1024]
+            else:
+                ps = p64[s : s + 1024]
+                dx = ps[:, None, 0] - p64[None, :, 0]
+                dy = ps[:, None, 1] - p64[None, :, 1]
+                near = (dx * dx + dy * dy) < r2
             gs = g[s : s + 1024, None]
             before = (g[None, :] > gs) | ((g[None, :] == gs) & (idx[None, :] < idx[s : s + 1024, None]))
             survive[s : s + 1024] = ~(near & before).any(dim=1)
@@ -320,18 +348,42 @@ class MaKeGNN(nn.Module):
         self.bin_score = nn.Parameter(torch.tensor([1.0]))
 
     @torch.no_grad()
-    def init_for_matching(self, proj_scale: float = 14.0) -> None:
+    def init_for_matching(self, proj_scale: float = 14.0, qk_gain: float = 1.0,
+                          cross_identity: float = 0.0) -> None:
         """Training initialisation (not part of the architecture): every residual branch starts
         at zero (the last linear layer of the encoder and of each G's MLP is zero-initialised,
         weights as well as biases) and the final projection is a scaled identity. The untrained
         network then is the identity on L2-normalised descriptors, so S starts as a scaled
         cosine similarity and Sinkhorn as a soft mutual nearest neighbour; training refines it.
         On a CPU budget of a few thousand steps this head start is what makes training useful.
+
+        ``qk_gain`` multiplies every attention query and key weight matrix (PyTorch's default
+        init otherwise). Features start as unit-norm descriptors (about 0.09 per channel), and
+        with the default init their attention logits spread across keys by about 0.003: every
+        attention is a plain mean and its gradient with respect to q and k is tiny. A gain g
+        multiplies the logits by g^2 (train/README.md "Diagnostics").
+
+        ``cross_identity`` = a > 0 starts every cross-image attention (ICA cross, MKACA inter) as
+        a soft nearest-neighbour lookup: W_q = W_k = a x the identity (zero biases), so head h's
+        logit is a^2 <x_i, y_j>_h / sqrt(d) over its own block of descriptor channels, the same
+        scaled-cosine head start the final projection gets. Within-image attention keeps
+        PyTorch's init (an identity there would only attend to the point itself).
         """
         nn.init.zeros_(self.kenc.lins[-1].weight)
         for mod in self.modules():
             if isinstance(mod, Propagation):
                 nn.init.zeros_(mod.mlp.lins[-1].weight)
+            if isinstance(mod, Attention):
+                mod.q.weight.mul_(qk_gain)
+                mod.k.weight.mul_(qk_gain)
+        if cross_identity > 0:
+            eye = cross_identity * torch.eye(self.cfg.descriptor_dim)
+            cross = [layer.cross_attn.attn for layer in self.ica]
+            cross += [layer.inter.attn for layer in self.mkaca]
+            for att in cross:
+                for lin in (att.q, att.k):
+                    lin.weight.copy_(eye)
+                    nn.init.zeros_(lin.bias)
         dim = self.cfg.descriptor_dim
         self.final_proj.weight.copy_(proj_scale * torch.eye(dim))
         nn.init.zeros_(self.final_proj.bias)
@@ -381,13 +433,19 @@ class MaKeGNN(nn.Module):
             r1 = [nms_radius(p1[i]) for i in range(b)]
             k0 = num_samples(m, ratio, k)
             k1 = num_samples(n, ratio, k)
+            nb0 = [nms_neighbours(p0[i], r0[i]) if m <= NMS_PRECOMPUTE_MAX else None
+                   for i in range(b)]
+            nb1 = [nms_neighbours(p1[i], r1[i]) if n <= NMS_PRECOMPUTE_MAX else None
+                   for i in range(b)]
         g0 = f0.new_ones((b, m))
         g1 = f1.new_ones((b, n))
         for bcas, mkaca in zip(self.bcas, self.mkaca):
             g0, g1 = bcas(f0, f1, g0, g1)
             with torch.no_grad():
-                i0 = torch.stack([sample_matchable(p0[i], g0[i], r0[i], k0) for i in range(b)])
-                i1 = torch.stack([sample_matchable(p1[i], g1[i], r1[i], k1) for i in range(b)])
+                i0 = torch.stack([sample_matchable(p0[i], g0[i], r0[i], k0, nb0[i])
+                                  for i in range(b)])
+                i1 = torch.stack([sample_matchable(p1[i], g1[i], r1[i], k1, nb1[i])
+                                  for i in range(b)])
             out["gammas"].append((g0, g1))
             out["indices"].append((i0, i1))
             f0, f1 = mkaca(f0, f1, g0, g1, i0, i1)

@@ -1,19 +1,20 @@
-"""Score candidate weights on validation pairs of the training photos against the NN + ratio test,
-so the weights to ship are picked without the held-out sets.
+"""Score candidate weights on validation pairs against the NN + ratio test, so the weights to ship
+are picked, and their match threshold calibrated, without the held-out sets.
 
-    python train/pick.py --val-pairs 128 --sweep 0.2,0.3 --dustbin 1.25,2,2.5 \
-        shipped=weights/makegnn_rootsift.safetensors \
-        ema2000=train/snapshots/session5_ema_step2000.safetensors \
-        "mix=blend(weights/makegnn_rootsift.safetensors,train/snapshots/session5_ema_step2000.safetensors,0.5)"
+    $PY train/pick.py --val-pairs 128 --rp --sweep 0.2,0.3 \
+        shipped=weights/makegnn_rootsift.safetensors new=RUN/ema.safetensors \
+        "mix=blend(RUN/ema.safetensors,RUN/best_ema.safetensors,0.5)"
 
 A candidate is LABEL=PATH (safetensors or training checkpoint) or LABEL=blend(A,B,W): the weights
 (1 - W) * A + W * B, element-wise over every floating-point tensor (A and B must be the same
-configuration, e.g. two snapshots of one run or a continuation and its start). Pairs: shards made with
-``--val-seed`` (default: the validation pairs of ``train.py --seed 1``) in ``--cache`` (default:
-``data.val_cache(n, val_seed)``, the directory ``train.py`` uses; generated here when missing), counted exactly as ``train.py`` validates
-(eval mode, both directions, predictions on ignored points left out). A candidate "dominates" the
-ratio test when both its precision and its recall are higher. ``--write LABEL=OUT`` exports one
-candidate as an f16 safetensors file (``export.save_model``).
+configuration, e.g. two snapshots of one run). Pairs: by default 1024-keypoint warps of the unseen
+photos (data.VAL_UNSEEN, never trained on; ``--val-photos v1`` for training photos), data seed
+``--val-seed``, in ``--cache`` (default ``data.val_cache(n, val_seed, kind)``, the directory
+``train.py`` validates from; generated here when missing), counted exactly as ``train.py``
+validates (eval mode, the service's sampling ratio, both directions, predictions on ignored points
+left out). A candidate "dominates" the ratio test when both its precision and its recall are
+higher. ``--write LABEL=OUT`` exports one candidate as an f16 safetensors file
+(``export.save_model``).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def val_pairs(cache: str, seed: int, count: int, n: int, kind: str = "v1") -> li
 
 
 @torch.no_grad()
-def projected(model: MaKeGNN, pairs: list[dict], k: int) -> list[tuple]:
+def projected(model: MaKeGNN, pairs: list[dict], ratio: float) -> list[tuple]:
     """Per pair: the final projections (mA, mB) and the GT, from one forward pass: everything the
     optimal-matching stage needs, so the dustbin score can be varied without the network."""
     model.eval()
@@ -69,9 +70,9 @@ def projected(model: MaKeGNN, pairs: list[dict], k: int) -> list[tuple]:
     hook = model.final_proj.register_forward_hook(lambda _m, _i, o: cap.append(o))
     try:
         for pair in pairs:
-            b = T.to_batch([pair])
+            b = T.to_batch([T.real_part(pair)])
             cap.clear()
-            model(b, k=k, sinkhorn_iters=1)
+            model(b, ratio=ratio, sinkhorn_iters=1)
             out.append((cap[0], cap[1], b["gt_matches0"], b["gt_matches1"]))
     finally:
         hook.remove()
@@ -98,11 +99,14 @@ def main() -> None:
     ap.add_argument("candidates", nargs="+", help="LABEL=PATH or LABEL=blend(A,B,W)")
     ap.add_argument("--cache", default=None, help="validation shard dir (default: train.py's "
                     "for --n and --val-seed, data.val_cache)")
-    ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET)
+    ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET,
+                    help="data seed of the pairs (default 1000004, train.py's validation seed)")
     ap.add_argument("--val-pairs", type=int, default=128)
-    ap.add_argument("--val-photos", choices=["v1", "unseen"], default="v1",
+    ap.add_argument("--val-photos", choices=["v1", "unseen"], default="unseen",
                     help="pairs of the training photos of set v1 or of data.VAL_UNSEEN's")
-    ap.add_argument("--n", type=int, default=512)
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--ratio", type=float, default=T.SERVICE_RATIO,
+                    help="BCAS sampling ratio (default: the service's, 128/2000)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sweep", default="0.2", help="match thresholds to score at (one forward "
                     "pass per pair), e.g. 0.1,0.15,0.2,0.25,0.3,0.4; 0.2 is the service default")
@@ -124,11 +128,10 @@ def main() -> None:
     if args.cache is None:
         args.cache = D.val_cache(args.n, args.val_seed, args.val_photos)
     pairs = val_pairs(args.cache, args.val_seed, args.val_pairs, args.n, args.val_photos)
-    k = max(1, round(args.n * 128 / 1000))
     base = T.ratio_test_val(pairs)
     bp, br = base["val_ratio_precision"], base["val_ratio_recall"]
     print(f"{len(pairs)} validation pairs (seed {args.val_seed}, photos {args.val_photos}), "
-          f"n={args.n}, k={k}")
+          f"n={args.n}, sampling ratio {args.ratio:g}")
     print("| candidate | precision | recall | P x R | matches/pair | dominates ratio test |")
     print("|---|---|---|---|---|---|")
     print(f"| NN + ratio 0.8 | {bp:.3f} | {br:.3f} | {bp * br:.3f} | - | - |")
@@ -139,7 +142,7 @@ def main() -> None:
         models[label] = model
         thresholds = [float(x) for x in args.sweep.split(",")]
         extra_t = T.RP_THRESHOLDS if args.rp else []
-        sweep = T.validate_sweep(model, pairs, k, 100, sorted({*thresholds, *extra_t}))
+        sweep = T.validate_sweep(model, pairs, args.ratio, 100, sorted({*thresholds, *extra_t}))
         for t in thresholds:
             r = sweep[t]
             p, rc = r["val_precision"], r["val_recall"]
@@ -154,7 +157,7 @@ def main() -> None:
                   f"{sweep[t]['val_matches'] if t is not None else 0:.0f} | "
                   f"{'yes' if rc > br else 'no'} |", flush=True)
         if args.dustbin:
-            proj = projected(model, pairs, k)
+            proj = projected(model, pairs, args.ratio)
             rows = []
             for z in [float(x) for x in args.dustbin.split(",")]:
                 r = dustbin_counts(proj, z)

@@ -32,6 +32,8 @@ import cv2  # noqa: E402
 cv2.setNumThreads(1)
 
 import data as D  # noqa: E402
+from diagnostics import forward_diagnostics, group_norms, group_of, real_part  # noqa: E402
+from diagnostics import summarise_entropy  # noqa: E402
 from eval import nn_match  # noqa: E402
 from export import save_model  # noqa: E402
 import model as model_module  # noqa: E402
@@ -39,6 +41,9 @@ from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 EPS = 1e-6
 DEVICE = torch.device("cpu")  # --device
+TRAIN_RATIO = 128 / 1000  # BCAS sampling ratio in training (MODEL.md)
+SERVICE_RATIO = 128 / 2000  # the service's default, used by validation
+MIN_POINTS = 16  # training skips a pair with fewer real keypoints in either image
 
 
 def make_config(name: str) -> Config:
@@ -46,6 +51,8 @@ def make_config(name: str) -> Config:
 
 
 def to_batch(pairs: list[dict]) -> dict:
+    """Stack pairs into a batch (they must have the same point counts; training passes one real
+    pair at a time, ``real_part``)."""
     out = {}
     for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"]:
         out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.float32))
@@ -89,13 +96,22 @@ def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return loss
 
 
+CLS_WEIGHT, CLS_REDUCE = 1.0, "mean"  # --cls-weight, --cls-reduce
+
+
 def compute_loss(out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+    """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls). MODEL.md's loss is weight
+    5 with the sum (30 x one layer's L_cls); the recipe averages the layers at weight 1, so the
+    near-chance classification terms no longer swamp the matching loss's gradient."""
     gt0, gt1 = batch["gt_matches0"], batch["gt_matches1"]
     lm = match_loss(out["log_p"], gt0, gt1)
     gt_cat = torch.cat([gt0, gt1], 1)
     lc = [balanced_bce(torch.cat([g0, g1], 1), gt_cat) for g0, g1 in out["gammas"]]
-    lcls = torch.stack(lc).sum() if lc else lm.new_zeros(())
-    return lm + 5 * lcls, {"loss_match": lm.item(), "loss_cls": lcls.item()}
+    if lc:
+        lcls = torch.stack(lc).mean() if CLS_REDUCE == "mean" else torch.stack(lc).sum()
+    else:
+        lcls = lm.new_zeros(())
+    return lm + CLS_WEIGHT * lcls, {"loss_match": lm.item(), "loss_cls": lcls.item()}
 
 
 def match_counts(pred0: torch.Tensor, gt0: torch.Tensor) -> tuple[int, int, int]:
@@ -117,23 +133,60 @@ def lr_at(args, step: int) -> float:
     return args.lr * (args.lr_min_ratio + (1 - args.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
+def _generate(cache: str, start: int, end: int, seed: int, n: int, photos: list[str]) -> None:
+    """Background process: write shards start..end-1 in order (skipping valid ones)."""
+    cv2.setNumThreads(1)
+    for s in range(start, end):
+        D.load_shard(cache, s, seed, n, photos)
+
+
 class Pool:
-    """Growing pool of cached pairs: shards_at(step) shards are available at a step."""
+    """Growing pool of cached pairs: shards_at(step) shards are available at a step. With
+    ``--gen-process`` a second process writes the shards ahead of the steps (one core
+    generates while the other trains); otherwise the training process generates them when due."""
 
     def __init__(self, args, photos):
         self.args, self.photos = args, photos
         self.shards: list[dict] = []
         self.gen_time = 0.0
         self.gen_pairs = 0
+        self.wait_time = 0.0
+        self.proc = None
 
     def shards_at(self, step: int) -> int:
         a = self.args
-        return a.init_shards + (step * a.batch) // (D.SHARD * a.reuse)
+        return a.init_shards + int((step * a.accum) // (D.SHARD * a.reuse))
+
+    def start_generator(self) -> None:
+        import multiprocessing as mp
+
+        a = self.args
+        end = self.shards_at(a.steps) + 1
+        ctx = mp.get_context("fork")
+        self.proc = ctx.Process(target=_generate, args=(a.cache, 0, end, a.seed, a.n, self.photos),
+                                daemon=True)
+        self.proc.start()
+
+    def _valid(self, s: int) -> bool:
+        path = D.shard_path(self.args.cache, s)
+        if not os.path.exists(path):
+            return False
+        try:
+            with np.load(path) as z:
+                return list(z["meta"]) == [self.args.seed, self.args.n, D.SHARD, D.DATA_VERSION]
+        except Exception:  # a shard being renamed into place, or damaged: not ready
+            return False
 
     def ensure(self, step: int) -> None:
         while len(self.shards) < self.shards_at(step):
             s = len(self.shards)
             t = time.time()
+            if self.proc is not None:
+                while not self._valid(s):
+                    if not self.proc.is_alive() and not self._valid(s):
+                        raise RuntimeError("the pair generator process died")
+                    time.sleep(0.2)
+                self.wait_time += time.time() - t
             existed = os.path.exists(D.shard_path(self.args.cache, s))
             self.shards.append(D.load_shard(self.args.cache, s, self.args.seed, self.args.n,
                                             self.photos))
@@ -144,7 +197,7 @@ class Pool:
     def get(self, i: int) -> dict:
         sh = self.shards[i // D.SHARD]
         j = i % D.SHARD
-        return {k: sh[k][j] for k in D.ARRAY_KEYS}
+        return real_part({k: sh[k][j] for k in D.ARRAY_KEYS})
 
     def __len__(self):
         return len(self.shards) * D.SHARD
@@ -174,13 +227,15 @@ def estimate_bn_stats(model, pool: Pool, count: int, k: int, sinkhorn_iters: int
         bn.momentum = None
     model.train()
     for i in range(min(count, len(pool))):
-        model(to_batch([pool.get(i)]), k=k, sinkhorn_iters=sinkhorn_iters)
+        pair = pool.get(i)
+        if min(len(pair["kpts0"]), len(pair["kpts1"])) >= MIN_POINTS:
+            model(to_batch([pair]), ratio=TRAIN_RATIO, k=k, sinkhorn_iters=sinkhorn_iters)
     for bn, m in zip(bns, saved):
         bn.momentum = m
 
 
 @torch.no_grad()
-def validate_sweep(model, pairs: list[dict], k: int, sinkhorn_iters: int,
+def validate_sweep(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
                    thresholds: list[float]) -> dict[float, dict]:
     """Eval-mode (inference) precision, recall and matches per pair on fixed validation pairs
     (training photos, another data seed: never the held-out evaluation sets) at each match
@@ -192,8 +247,8 @@ def validate_sweep(model, pairs: list[dict], k: int, sinkhorn_iters: int,
     model.eval()
     acc = {t: [0, 0, 0, 0] for t in thresholds}
     for pair in pairs:
-        b = to_batch([pair])
-        out = model(b, k=k, sinkhorn_iters=sinkhorn_iters, threshold=0.0)
+        b = to_batch([real_part(pair)])
+        out = model(b, ratio=ratio, sinkhorn_iters=sinkhorn_iters, threshold=0.0)
         for t in thresholds:
             for m, sc, gt in [("matches0", "mscores0", "gt_matches0"),
                               ("matches1", "mscores1", "gt_matches1")]:
@@ -210,10 +265,10 @@ def validate_sweep(model, pairs: list[dict], k: int, sinkhorn_iters: int,
                 "val_matches": n / max(1, len(pairs))} for t, (c, p, g, n) in acc.items()}
 
 
-def validate(model, pairs: list[dict], k: int, sinkhorn_iters: int,
+def validate(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
              threshold: float = DEFAULT_THRESHOLD) -> dict:
     """``validate_sweep`` at one threshold."""
-    return validate_sweep(model, pairs, k, sinkhorn_iters, [threshold])[threshold]
+    return validate_sweep(model, pairs, ratio, sinkhorn_iters, [threshold])[threshold]
 
 
 RP_THRESHOLDS = [round(0.02 + 0.01 * i, 2) for i in range(79)]  # 0.02 ... 0.80
@@ -231,11 +286,12 @@ def recall_at_precision(sweep: dict, precision: float) -> tuple[float, float | N
     return best, at
 
 
-def validate_rp(model, pairs: list[dict], k: int, sinkhorn_iters: int, ratio_precision: float,
-                threshold: float = DEFAULT_THRESHOLD) -> dict:
+def validate_rp(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
+                ratio_precision: float, threshold: float = DEFAULT_THRESHOLD) -> dict:
     """``validate`` at ``threshold`` plus the recall at the ratio test's precision over
     RP_THRESHOLDS (val_r_at_p, val_r_at_p_threshold), from the same forward passes."""
-    sweep = validate_sweep(model, pairs, k, sinkhorn_iters, sorted({threshold, *RP_THRESHOLDS}))
+    sweep = validate_sweep(model, pairs, ratio, sinkhorn_iters,
+                           sorted({threshold, *RP_THRESHOLDS}))
     r, t = recall_at_precision(sweep, ratio_precision)
     return {**sweep[threshold], "val_r_at_p": r, "val_r_at_p_threshold": t}
 
@@ -246,6 +302,7 @@ def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
     the training distribution, logged once so selection never needs the held-out sets."""
     c = p = g = 0
     for pair in pairs:
+        pair = real_part(pair)
         for a, b, gt in [("desc0", "desc1", "gt_matches0"), ("desc1", "desc0", "gt_matches1")]:
             pred = nn_match(pair[a].astype(np.float32), pair[b].astype(np.float32), ratio, False)
             cc, pp, gg = match_counts(torch.from_numpy(pred), torch.from_numpy(
@@ -256,7 +313,7 @@ def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
 
 def export_snapshot(path: str, model, name: str, train_steps: int) -> None:
     """f16 safetensors of the current weights, versioned by the total training steps."""
-    save_model(model, path, f16=True, name=name, version=f"step{train_steps}",
+    save_model(plain_copy(model), path, f16=True, name=name, version=f"step{train_steps}",
                extra={"train_steps": str(train_steps)})
 
 
@@ -279,119 +336,252 @@ class WeightEMA:
                 self.state[k].mul_(self.decay).add_(v.detach(), alpha=1 - self.decay)
 
     def copy_of(self, model: torch.nn.Module) -> torch.nn.Module:
-        """A copy of ``model`` holding the averaged weights."""
+        """A copy of ``model`` holding the averaged weights (parametrisations folded: the
+        average is of the parameters, folded after)."""
         m = copy.deepcopy(model)
         m.load_state_dict({**model.state_dict(), **self.state})
-        return m
+        return plain_copy(m)
 
 
-def save_checkpoint(path, model, opt, step, cfg, rng, log, args, ema=None):
+class ScaledIdentity(torch.nn.Module):
+    """Parametrisation of the final projection W = exp(log_scale) * (I + delta) (``--proj-reparam``).
+    The matching init is W = 14 I; Adam moves a raw entry of W by about lr per step, which is
+    0.0002% of 14 at lr 3e-5, so the projection never leaves its init. As a log scale (its own
+    learning rate, ``--lr-scale``) and a residual delta of order 1, both learn at the pace of the
+    rest of the network. Exports fold it back into the plain ``final_proj.weight``."""
+
+    def forward(self, log_scale: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        eye = torch.eye(delta.shape[0], dtype=delta.dtype, device=delta.device)
+        return log_scale.exp() * (eye + delta)
+
+    def right_inverse(self, w: torch.Tensor):
+        scale = torch.diagonal(w).mean()
+        eye = torch.eye(w.shape[0], dtype=w.dtype, device=w.device)
+        return scale.log().reshape(()), w / scale - eye
+
+
+class HeadTemperature(torch.nn.Module):
+    """Parametrisation of an attention block's key weights W_k = exp(t_h) * V per head h
+    (``--attn-temp``). The key bias adds q . b_k, the same for every key of a query, so it cancels
+    in the softmax: exp(t_h) is exactly head h's logit temperature. Its own learning rate
+    (``--lr-temp``) lets the network sharpen attention in tens of steps where the raw weights
+    would need thousands; exports fold it into the plain ``k.weight``."""
+
+    def __init__(self, heads: int, init: float):
+        super().__init__()
+        self.heads, self.init = heads, init
+
+    def forward(self, t: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        d = v.shape[0] // self.heads
+        return v * t.exp().repeat_interleave(d)[:, None]
+
+    def right_inverse(self, w: torch.Tensor):
+        t = torch.full((self.heads,), math.log(self.init), dtype=w.dtype, device=w.device)
+        return t, w / self.init
+
+
+def add_proj_reparam(model: MaKeGNN) -> None:
+    from torch.nn.utils import parametrize
+
+    parametrize.register_parametrization(model.final_proj, "weight", ScaledIdentity(),
+                                         unsafe=True)
+
+
+def add_attn_temperature(model: MaKeGNN, init: float) -> None:
+    """``HeadTemperature`` on every attention block's keys; the key weights start at ``init``
+    times their initial values (the logits' temperature)."""
+    from torch.nn.utils import parametrize
+
+    from model import Attention
+
+    for mod in model.modules():
+        if isinstance(mod, Attention):
+            parametrize.register_parametrization(mod.k, "weight",
+                                                 HeadTemperature(mod.heads, init), unsafe=True)
+
+
+def plain_copy(model: MaKeGNN) -> MaKeGNN:
+    """A copy with the parametrisation folded into plain tensors (export, EMA, validation)."""
+    from torch.nn.utils import parametrize
+
+    if not any(parametrize.is_parametrized(m) for m in model.modules()):
+        return copy.deepcopy(model)
+    # (not deepcopy + remove_parametrizations: the copy shares the parametrised class, and
+    # removing the parametrisation from it would break the original)
+    state = {k: v for k, v in model.state_dict().items() if ".parametrizations." not in k}
+    with torch.no_grad():
+        for name, mod in model.named_modules():
+            if parametrize.is_parametrized(mod):
+                for tname in mod.parametrizations:
+                    state[f"{name}.{tname}"] = getattr(mod, tname).detach().clone()
+    m = MaKeGNN(model.cfg).to(next(model.parameters()).device)
+    m.load_state_dict(state)
+    for a, b in zip(m.modules(), model.modules()):
+        a.training = b.training
+    return m
+
+
+def param_name_group(name: str) -> str:
+    """Optimiser group of a parameter name (the parametrised projection's log scale on its
+    own, the dustbin on its own, attention q/k weights on their own)."""
+    if name.endswith("parametrizations.weight.original0"):
+        return "proj_scale" if name.startswith("final_proj") else "attn_temp"
+    return group_of(name)
+
+
+def save_checkpoint(path, model, opt, step, cfg, rng, log, args, ema=None, init_state=None):
     ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
           "config": dataclasses.asdict(cfg), "rng_numpy": rng.bit_generator.state,
           "rng_torch": torch.get_rng_state(), "log": log, "args": vars(args),
-          "ema": None if ema is None else ema.state}
+          "ema": None if ema is None else ema.state, "init_state": init_state}
     tmp = path + ".tmp"
     torch.save(ck, tmp)
     os.replace(tmp, path)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--config", choices=["paper", "superglue"], default="paper")
-    ap.add_argument("--steps", type=int, default=4000)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--n", type=int, default=512, help="keypoints per image")
-    ap.add_argument("--k", type=int, default=None, help="sampled points per BCAS layer "
-                    "(default round(n * 128 / 1000))")
-    ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=1e-4)
+def build_optimizer(model: torch.nn.Module, args) -> torch.optim.Optimizer:
+    """Adam with per-group learning rates: base --lr, attention q/k x --lr-qk-mult, the dustbin
+    score at --lr-bin, the projection's log scale at --lr-scale. Each group's ``lr_mult`` is
+    applied to the schedule's value every step."""
+    groups: dict[str, list] = {}
+    for name, p in model.named_parameters():
+        g = param_name_group(name)
+        if g in ("ica_qk", "mkaca_qk"):
+            key = "qk"
+        elif g in ("bin_score", "proj_scale", "attn_temp"):
+            key = g
+        else:
+            key = "base"
+        groups.setdefault(key, []).append(p)
+    mult = {"base": 1.0, "qk": args.lr_qk_mult, "bin_score": args.lr_bin / args.lr,
+            "proj_scale": args.lr_scale / args.lr, "attn_temp": args.lr_temp / args.lr}
+    return torch.optim.Adam([{"params": ps, "lr_mult": mult[k], "name": k}
+                             for k, ps in sorted(groups.items())], lr=args.lr)
+
+
+def grad_norms(model: torch.nn.Module) -> dict[str, float]:
+    acc: dict[str, float] = {}
+    for name, p in model.named_parameters():
+        if p.grad is not None:
+            g = param_name_group(name)
+            acc[g] = acc.get(g, 0.0) + float(p.grad.detach().double().pow(2).sum())
+    return {k: v ** 0.5 for k, v in acc.items()}
+
+
+def add_recipe_args(ap: argparse.ArgumentParser) -> None:
+    """The optimisation recipe's flags (train.py and overfit.py)."""
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--lr-qk-mult", type=float, default=1.0,
+                    help="learning-rate multiplier of the attention query/key weights")
+    ap.add_argument("--lr-bin", type=float, default=3e-3, help="learning rate of the dustbin score")
+    ap.add_argument("--lr-scale", type=float, default=3e-3,
+                    help="learning rate of the final projection's log scale (--proj-reparam)")
+    ap.add_argument("--proj-reparam", action=argparse.BooleanOptionalAction, default=True,
+                    help="train the final projection as exp(s) (I + delta) (ScaledIdentity)")
+    ap.add_argument("--qk-gain", type=float, default=1.0,
+                    help="init: multiply attention q/k weights by this (model.init_for_matching)")
+    ap.add_argument("--cross-identity", type=float, default=0.0, metavar="A",
+                    help="init: cross-image attention q/k weights A x identity (soft nearest "
+                    "neighbour; model.init_for_matching); 0: PyTorch's init x --qk-gain")
+    ap.add_argument("--attn-temp", type=float, default=8.0, metavar="T0",
+                    help="learn a logit temperature per attention head, starting at T0 "
+                    "(HeadTemperature; 0: off)")
+    ap.add_argument("--lr-temp", type=float, default=1e-2,
+                    help="learning rate of the attention temperatures (log scale)")
+    ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: none)")
+    ap.add_argument("--cls-weight", type=float, default=1.0)
+    ap.add_argument("--cls-reduce", choices=["mean", "sum"], default="mean",
+                    help="the classification loss over BCAS layers (MODEL.md: 5 x sum)")
     ap.add_argument("--init", choices=["matching", "default"], default="matching",
                     help="matching: residual branches zero, final projection 14 x identity "
                          "(model.MaKeGNN.init_for_matching); default: PyTorch's init")
-    ap.add_argument("--init-from", default=None, metavar="SAFETENSORS",
-                    help="start from these weights (an f16/f32 export, BatchNorm statistics "
-                         "included and kept frozen) instead of --init; the step counter starts "
-                         "at 0 and exports count train_steps from the file's train_steps")
-    ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
+
+
+def build_model(args, cfg: Config) -> MaKeGNN:
+    """The model as the recipe trains it: init, then the reparametrisations (folded on export)."""
+    torch.manual_seed(args.seed)
+    model = MaKeGNN(cfg)
+    if args.init == "matching":
+        model.init_for_matching(14.0, qk_gain=args.qk_gain, cross_identity=args.cross_identity)
+    if args.proj_reparam:
+        add_proj_reparam(model)
+    if args.attn_temp > 0:
+        add_attn_temperature(model, args.attn_temp)
+    return model.to(DEVICE)
+
+
+def set_loss_weights(args) -> None:
+    global CLS_WEIGHT, CLS_REDUCE
+    CLS_WEIGHT, CLS_REDUCE = args.cls_weight, args.cls_reduce
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", choices=["paper", "superglue"], default="paper")
+    ap.add_argument("--steps", type=int, default=4000, help="optimizer steps; the cosine "
+                    "schedule ends here (on the global step, so a resumed run continues it)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--n", type=int, default=512, help="keypoints per training image (top n by "
+                    "SIFT response; images with fewer train on what they have, no padding)")
+    ap.add_argument("--val-n", type=int, default=1024, help="keypoints per validation image")
+    ap.add_argument("--accum", type=int, default=8, help="pairs per optimizer step (one "
+                    "forward each, gradients accumulated: the effective batch)")
+    add_recipe_args(ap)
+    ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="cosine")
     ap.add_argument("--warmup", type=int, default=100)
-    ap.add_argument("--lr-min-ratio", type=float, default=0.1)
+    ap.add_argument("--lr-min-ratio", type=float, default=0.05)
     ap.add_argument("--sinkhorn-iters", type=int, default=100)
-    ap.add_argument("--sinkhorn-grad-iters", type=int, default=0, metavar="T",
+    ap.add_argument("--sinkhorn-grad-iters", type=int, default=10, metavar="T",
                     help="differentiate only the last T Sinkhorn iterations (0: all); the forward "
                     "is unchanged, the gradient nearly so once Sinkhorn has converged")
-    ap.add_argument("--amp", choices=["none", "bf16"], default="none",
+    ap.add_argument("--amp", choices=["none", "bf16"], default="bf16",
                     help="bf16 autocast for the training forward (Sinkhorn stays f32); "
                     "validation, BatchNorm estimation and exports are f32")
-    ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and sampler seed")
-    ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v1",
+    ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and init/sampler seed")
+    ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v4",
                     help="training photo set (data.py): v2-v4 add Debian photos")
-    ap.add_argument("--val-seed", type=int, default=None,
-                    help="data seed of the validation pairs (default seed + 1000003); they are "
-                    "made from photo set v1 (or the unseen photos, --val-photos) whatever the "
-                    "training set, so validations of runs on different sets compare")
+    ap.add_argument("--val-seed", type=int, default=1_000_004,
+                    help="data seed of the validation pairs (made from data.VAL_UNSEEN's "
+                    "photos, never trained on, whatever the training set)")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "/work/.cache/pairs/n{n}_s{seed}, with _pN for photo set vN, v2-v4)")
-    ap.add_argument("--init-shards", type=int, default=8)
+                    "/work/.cache/pairs/n{n}_s{seed}_p{set}_d{DATA_VERSION})")
+    ap.add_argument("--init-shards", type=int, default=4)
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
-    ap.add_argument("--log-every", type=int, default=25)
+    ap.add_argument("--gen-process", action=argparse.BooleanOptionalAction, default=True,
+                    help="generate pairs in a second process, ahead of the steps")
+    ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--ckpt-minutes", type=float, default=5.0)
-    ap.add_argument("--export", default=None, help="f16 safetensors snapshot written with "
-                    "each checkpoint (default OUT/latest.safetensors)")
     ap.add_argument("--name", default="makegnn-rootsift")
-    ap.add_argument("--freeze-bn-at", type=int, default=250,
+    ap.add_argument("--freeze-bn-at", type=int, default=100,
                     help="at this step re-estimate BatchNorm statistics exactly over --bn-pairs "
                          "pairs and freeze them for the rest of training (train = inference); "
-                         "-1: never (batch statistics throughout, as in session-1 runs)")
+                         "-1: never")
     ap.add_argument("--bn-pairs", type=int, default=64)
-    ap.add_argument("--val-every", type=int, default=250, help="eval-mode validation period")
+    ap.add_argument("--val-every", type=int, default=100, help="eval-mode validation period")
     ap.add_argument("--val-pairs", type=int, default=32)
-    ap.add_argument("--val-photos", choices=["v1", "unseen"], default="v1",
-                    help="validation pairs from the training photos of set v1 (new warps) or "
-                    "from data.VAL_UNSEEN's photos, never trained on")
-    ap.add_argument("--select", choices=["pr", "r_at_p"], default="pr",
-                    help="best*.safetensors by validation precision x recall at the default "
-                    "threshold (pr) or by the recall at the ratio test's validation precision over "
-                    "a threshold sweep (r_at_p: a calibration-free comparison with the baseline)")
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
-                    help="also keep an exponential moving average of the weights (e.g. 0.999): "
-                    "validated beside the raw weights, OUT/ema.safetensors, OUT/best_ema.safetensors")
+    ap.add_argument("--ema", type=float, default=0.995, metavar="DECAY",
+                    help="exponential moving average of the weights (0: none), validated beside "
+                    "the raw weights: OUT/ema.safetensors, OUT/best_ema.safetensors")
     args = ap.parse_args()
     global DEVICE
     DEVICE = torch.device(args.device)
+    set_loss_weights(args)
     torch.set_num_threads(args.threads)
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
     if args.cache is None:
-        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}" + (
-            "" if args.photos == "v1" else f"_p{args.photos[1:]}")
-    if args.export is None:
-        args.export = os.path.join(args.out, "latest.safetensors")
-    k = args.k if args.k is not None else max(1, round(args.n * 128 / 1000))
+        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}_p{args.photos[1:]}" \
+            f"_d{D.DATA_VERSION}"
     os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "checkpoint.pt")
     log_path = os.path.join(args.out, "log.jsonl")
 
     cfg = make_config(args.config)
-    torch.manual_seed(args.seed)
-    model = MaKeGNN(cfg)
-    base_steps = 0
-    if args.init_from is not None:
-        from export import load_model
-
-        loaded = load_model(args.init_from)
-        assert loaded.cfg == cfg, f"{args.init_from} is not the --config {args.config} model"
-        model.load_state_dict(loaded.state_dict())
-        from safetensors import safe_open
-
-        with safe_open(args.init_from, "pt") as f:
-            base_steps = int(f.metadata().get("train_steps", "0"))
-        args.freeze_bn_at = 0  # the file's statistics were frozen in training: keep them
-    elif args.init == "matching":
-        model.init_for_matching(14.0)
-    model.to(DEVICE)
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    model = build_model(args, cfg)
+    init_state = {kk: v.detach().clone() for kk, v in plain_copy(model).state_dict().items()}
+    opt = build_optimizer(model, args)
     rng = np.random.default_rng([args.seed, 987654321])
     step, log, ck = 0, [], None
     if args.resume and os.path.exists(ckpt_path):
@@ -400,6 +590,7 @@ def main() -> None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, log = ck["step"], ck["log"]
+        init_state = ck.get("init_state", init_state)
         rng.bit_generator.state = ck["rng_numpy"]
         torch.set_rng_state(ck["rng_torch"])
         with open(log_path, "w") as f:  # the log file is rewritten to match the checkpoint
@@ -418,136 +609,161 @@ def main() -> None:
             ema.state = {kk: v.to(DEVICE) for kk, v in ck["ema"].items()}
     photos = D.train_photos(photo_set=args.photos)
     pool = Pool(args, photos)
-    # validation pairs: new warps of set v1's photos, or of data.VAL_UNSEEN's (--val-photos)
-    val_seed = args.seed + D.VAL_SEED_OFFSET if args.val_seed is None else args.val_seed
-    val_cache = D.val_cache(args.n, val_seed, args.val_photos)
-    val_photos = D.val_photos(args.val_photos)
+    val_cache = D.val_cache(args.val_n, args.val_seed, "unseen")
+    val_photos = D.val_photos("unseen")
     val_pairs: list[dict] = []
     for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(val_cache, s, val_seed, args.n, val_photos)
+        sh = D.load_shard(val_cache, s, args.val_seed, args.val_n, val_photos)
         val_pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
     val_pairs = val_pairs[: args.val_pairs]
+    if args.gen_process:
+        pool.start_generator()
     best_path = os.path.join(args.out, "best.safetensors")
     best_ema_path = os.path.join(args.out, "best_ema.safetensors")
-    print(f"{len(photos)} training photos; n={args.n} k={k} batch={args.batch} cache={args.cache}",
+    print(f"{len(photos)} training photos; n={args.n} accum={args.accum} cache={args.cache}",
           flush=True)
     baseline = ratio_test_val(val_pairs)
     with open(os.path.join(args.out, "val_baseline.json"), "w") as f:
         json.dump(baseline, f)
     print(" ".join(f"{kk}={v:.4f}" for kk, v in baseline.items()), flush=True)
 
-    def val(m) -> dict:
-        if args.select == "r_at_p":
-            return validate_rp(m, val_pairs, k, args.sinkhorn_iters,
-                               baseline["val_ratio_precision"])
-        return validate(m, val_pairs, k, args.sinkhorn_iters)
+    def val(m, diagnose: bool) -> dict:
+        row = validate_rp(m, val_pairs, SERVICE_RATIO, args.sinkhorn_iters,
+                          baseline["val_ratio_precision"])
+        if diagnose:  # learning diagnostics on the first 8 validation pairs
+            dg = forward_diagnostics(m, val_pairs[:8], SERVICE_RATIO, args.sinkhorn_iters)
+            row["attn_entropy"] = summarise_entropy(dg["attention_entropy"])
+            row["matchability_auc"] = dg["matchability_auc"]
+            row["rel_change"] = {g: r["rel_change"] if r["rel_change"] == r["rel_change"]
+                                 else r["change_rms"]
+                                 for g, r in group_norms(plain_copy(m).state_dict(),
+                                                         init_state).items()}
+            fp = plain_copy(m).final_proj.weight.detach()
+            row["proj_scale"] = float(torch.diagonal(fp).mean())
+            row["bin_score"] = float(m.bin_score.detach()[0])
+            temps: dict[str, list[float]] = {}
+            for name, p in m.named_parameters():
+                if param_name_group(name) == "attn_temp":
+                    temps.setdefault(name.split(".")[0], []).append(float(p.detach().exp().mean()))
+            if temps:
+                row["attn_temperature"] = {kk: float(np.mean(v)) for kk, v in temps.items()}
+        return row
 
-    def score(row: dict, prefix: str = "") -> float:
-        if args.select == "r_at_p":
-            return row.get(f"{prefix}val_r_at_p", -1.0)
-        return row[f"{prefix}val_precision"] * row[f"{prefix}val_recall"]
-
-    best = max([score(r) for r in log if "val_precision" in r], default=-1.0)
-    best_ema = max([score(r, "ema_") for r in log if "ema_val_precision" in r], default=-1.0)
+    best = max([r.get("val_r_at_p", -1.0) for r in log], default=-1.0)
+    best_ema = max([r.get("ema_val_r_at_p", -1.0) for r in log], default=-1.0)
     bn_frozen = 0 <= args.freeze_bn_at <= step
-    if args.init_from is not None and step == 0:
-        # the starting point's validation: best.safetensors is written only when a later
-        # validation beats it
-        row = {"step": 0, "init_from": args.init_from, "base_steps": base_steps,
-               **val(model), "time": time.time()}
-        best = score(row)
-        best_ema = max(best_ema, best)  # the average starts at these weights
+    if step == 0:
+        row = {"step": 0, **val(model, True), "time": time.time()}
         log.append(row)
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
-        print(" ".join(f"{kk}={v}" for kk, v in row.items() if kk != "time"), flush=True)
+        print(json.dumps({kk: v for kk, v in row.items() if kk != "time"}), flush=True)
     set_train_mode(model, bn_frozen)
-    from tqdm import tqdm
-
-    bar = tqdm(total=args.steps, initial=step, mininterval=30, dynamic_ncols=False, ncols=100,
-               file=sys.stdout)
     acc = {"loss": 0.0, "loss_match": 0.0, "loss_cls": 0.0, "n": 0, "correct": 0, "pred": 0,
-           "gt": 0, "skipped": 0}
+           "gt": 0, "skipped": 0, "steps": 0, "clipped": 0, "few_points": 0}
+    gacc: dict[str, float] = {}
     t_last_ckpt = time.time()
     t_window = time.time()
     train_time = 0.0
     while step < args.steps:
-        pool.ensure(step)
+        pool.ensure(step + 1)
         if step == args.freeze_bn_at and not bn_frozen:
-            estimate_bn_stats(model, pool, args.bn_pairs, k, args.sinkhorn_iters)
+            estimate_bn_stats(model, pool, args.bn_pairs, None, args.sinkhorn_iters)
             bn_frozen = True
             set_train_mode(model, bn_frozen)
-            bar.write(f"step {step}: BatchNorm statistics re-estimated over {args.bn_pairs} pairs "
-                      "and frozen")
-        idx = rng.integers(0, len(pool), args.batch)
-        batch = to_batch([pool.get(int(i)) for i in idx])
+            print(f"step {step}: BatchNorm statistics re-estimated over {args.bn_pairs} pairs "
+                  "and frozen", flush=True)
+        lr = lr_at(args, step)
         for g in opt.param_groups:
-            g["lr"] = lr_at(args, step)
+            g["lr"] = lr * g["lr_mult"]
         t0 = time.time()
-        with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            out = model(batch, k=k, sinkhorn_iters=args.sinkhorn_iters)
-            loss, parts = compute_loss(out, batch)
         opt.zero_grad(set_to_none=True)
-        if torch.isfinite(loss):
-            loss.backward()
+        ok = True
+        for i in rng.integers(0, len(pool), args.accum):
+            pair = pool.get(int(i))
+            if min(len(pair["kpts0"]), len(pair["kpts1"])) < MIN_POINTS:
+                acc["few_points"] += 1  # a nearly blank view: nothing to learn, and BatchNorm
+                continue  # in training mode needs more than one point
+            batch = to_batch([pair])
+            with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+                out = model(batch, ratio=TRAIN_RATIO, sinkhorn_iters=args.sinkhorn_iters)
+                loss, parts = compute_loss(out, batch)
+            if torch.isfinite(loss):
+                (loss / args.accum).backward()
+            else:
+                ok = False
+            with torch.no_grad():
+                for pm, gm in [(out["matches0"], batch["gt_matches0"]),
+                               (out["matches1"], batch["gt_matches1"])]:
+                    c, p, g = match_counts(pm, gm)
+                    acc["correct"] += c
+                    acc["pred"] += p
+                    acc["gt"] += g
+            acc["loss"] += loss.item()
+            acc["loss_match"] += parts["loss_match"]
+            acc["loss_cls"] += parts["loss_cls"]
+            acc["n"] += 1
+        if ok:
+            for kk, v in grad_norms(model).items():
+                gacc[kk] = gacc.get(kk, 0.0) + v
+            total = torch.nn.utils.clip_grad_norm_(model.parameters(),
+                                                   args.clip if args.clip > 0 else float("inf"))
+            acc["clipped"] += int(args.clip > 0 and float(total) > args.clip)
+            gacc["total"] = gacc.get("total", 0.0) + float(total)
             opt.step()
             if ema is not None:
                 ema.update(model)
         else:
             acc["skipped"] += 1
+        acc["steps"] += 1
         train_time += time.time() - t0
         step += 1
-        with torch.no_grad():
-            for pm, gm in [(out["matches0"], batch["gt_matches0"]),
-                           (out["matches1"], batch["gt_matches1"])]:
-                c, p, g = match_counts(pm, gm)
-                acc["correct"] += c
-                acc["pred"] += p
-                acc["gt"] += g
-        acc["loss"] += loss.item()
-        acc["loss_match"] += parts["loss_match"]
-        acc["loss_cls"] += parts["loss_cls"]
-        acc["n"] += 1
-        bar.update(1)
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_window
-            row = {"step": step, "loss": acc["loss"] / acc["n"],
-                   "loss_match": acc["loss_match"] / acc["n"],
-                   "loss_cls": acc["loss_cls"] / acc["n"],
+            ns = max(1, acc["steps"] - acc["skipped"])
+            row = {"step": step, "loss": acc["loss"] / max(1, acc["n"]),
+                   "loss_match": acc["loss_match"] / max(1, acc["n"]),
+                   "loss_cls": acc["loss_cls"] / max(1, acc["n"]),
                    "precision": acc["correct"] / max(1, acc["pred"]),
                    "recall": acc["correct"] / max(1, acc["gt"]),
-                   "lr": lr_at(args, step - 1), "s_per_step": dt / acc["n"],
-                   "pairs": len(pool), "skipped": acc["skipped"], "bn_frozen": bn_frozen,
+                   "lr": lr, "s_per_step": dt / acc["steps"],
+                   "grad_norm": {kk: v / ns for kk, v in sorted(gacc.items())},
+                   "clipped": acc["clipped"], "pairs": len(pool), "skipped": acc["skipped"],
+                   "few_points": acc["few_points"],
+                   "bn_frozen": bn_frozen, "data_wait_s": round(pool.wait_time, 1),
                    "time": time.time()}
             if step % args.val_every == 0 or step == args.steps:
-                row.update(val(model))
-                if score(row) > best:
-                    best = score(row)
-                    export_snapshot(best_path, model, args.name, base_steps + step)
+                row.update(val(model, True))
+                if row["val_r_at_p"] > best:
+                    best = row["val_r_at_p"]
+                    export_snapshot(best_path, model, args.name, step)
                 if ema is not None:
                     averaged = ema.copy_of(model)
-                    row.update({f"ema_{kk}": v for kk, v in val(averaged).items()})
-                    if score(row, "ema_") > best_ema:
-                        best_ema = score(row, "ema_")
-                        export_snapshot(best_ema_path, averaged, args.name, base_steps + step)
+                    row.update({f"ema_{kk}": v for kk, v in val(averaged, False).items()})
+                    if row["ema_val_r_at_p"] > best_ema:
+                        best_ema = row["ema_val_r_at_p"]
+                        export_snapshot(best_ema_path, averaged, args.name, step)
             log.append(row)
             with open(log_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
-            bar.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                               for k, v in row.items() if k != "time"))
+            print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in row.items() if k not in ("time", "grad_norm")),
+                  flush=True)
             acc = {k: 0 if isinstance(v, int) else 0.0 for k, v in acc.items()}
+            gacc = {}
             t_window = time.time()
         if (step % args.log_every == 0 and time.time() - t_last_ckpt > args.ckpt_minutes * 60) \
                 or step == args.steps:
-            save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args, ema)
-            export_snapshot(args.export, model, args.name, base_steps + step)
+            save_checkpoint(ckpt_path, model, opt, step, cfg, rng, log, args, ema, init_state)
+            export_snapshot(os.path.join(args.out, "latest.safetensors"), model, args.name, step)
             if ema is not None:
                 export_snapshot(os.path.join(args.out, "ema.safetensors"), ema.copy_of(model),
-                                args.name, base_steps + step)
+                                args.name, step)
             t_last_ckpt = time.time()
-            bar.write(f"checkpoint step {step}; model {train_time:.0f}s, data "
-                      f"{pool.gen_time:.0f}s for {pool.gen_pairs} pairs")
-    bar.close()
+            print(f"checkpoint step {step}; model {train_time:.0f}s, waited for data "
+                  f"{pool.wait_time:.0f}s", flush=True)
+    if pool.proc is not None:
+        pool.proc.terminate()
     print("done", flush=True)
 
 
