@@ -65,7 +65,7 @@ DEBIAN_PHOTOS = {
                                     for f in ["BytheWater", "ColorfulCups", "EveningGlow",
                                               "FallenLeaf", "Grey", "OneStandsOut", "Path"]],
 }
-# Photo set "v3" (session 7) adds real photographs from nine more bookworm packages (surveyed
+# Photo set "v3" adds real photographs from nine more bookworm packages (surveyed
 # for photos vs. art and for licences; train/README.md): GCompris' monument and world-music
 # photos (inside Qt resource bundles: a member "X.rcc:/path" is the resource /path of the bundle
 # X.rcc, read by ``rcc_read``), Tux Paint's photo templates, LXQt and Palapeli photos, and photos
@@ -124,8 +124,8 @@ def _gcompris(bundle: str, folder: str, names: list[str], suffix: str = ".webp")
             for n in names]
 
 
-# Photo set "v4" (session 10) adds 68 more real photographs from two of set v3's packages (the
-# survey of session 10, train/README.md): GCompris' animal photos (erase, explore_farm_animals,
+# Photo set "v4" adds 68 more real photographs from two of set v3's packages (the
+# survey in train/README.md): GCompris' animal photos (erase, explore_farm_animals,
 # explore_world_animals), its "details" landmark photos, underwater scenes (clickgame), two more
 # pyramids and a music scene, and five Tux Paint photos. Weaker texture than set v3's on the whole
 # (soft backgrounds); drawings, cut-outs, paintings and mostly flat or blurred photos are left out.
@@ -152,7 +152,7 @@ DEBIAN_PHOTOS_V4 = {
         "mossy_bark", "spiders_web", "sun_behind_clouds", "sun_behind_leaves"]]
     + ["usr/share/tuxpaint/starters/reef-back.png"],
 }
-# The exact package versions set v2 was built from (bookworm; session 5), fetched pinned, and the
+# The exact package versions set v2 was built from (bookworm), fetched pinned, and the
 # sha256 of every listed member as packaged (train/photos_v2.sha256): a later fetch that would
 # train on other pixels fails instead of silently changing the data.
 DEBIAN_VERSIONS = {
@@ -161,7 +161,7 @@ DEBIAN_VERSIONS = {
     "lomiri-wallpapers-16.04": "20.04.0-2",
     "lomiri-wallpapers-20.04": "20.04.0-2",
     "plasma-workspace-wallpapers": "4:5.27.5-2",
-    # set v3 (session 7), all from bookworm's release pool
+    # set v3, all from bookworm's release pool
     "gcompris-qt-data": "3.1-2",
     "tuxpaint-data": "1:0.9.28-sdl2-1",
     "lxqt-themes": "1.2.0-1",

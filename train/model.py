@@ -1,6 +1,6 @@
 """MaKeGNN PyTorch reference model.
 
-Follows ../shared/design/MODEL.md exactly; the Rust engine (src/engine) reproduces this file.
+Follows docs/model.md (the design page) exactly; the Rust engine (src/engine) reproduces this file.
 Every parameter name in ``state_dict()`` is the tensor name in the safetensors weights file
 (see docs/weights.md), so export is 1:1.
 

@@ -1,13 +1,18 @@
 """Train MaKeGNN (or the SuperGlue-config baseline) on random-homography pairs, on CPU.
 
-    python train/train.py --config paper --steps 4000 --out /work/.cache/runs/makegnn
-    python train/train.py --config paper --steps 4000 --out /work/.cache/runs/makegnn --resume
+    python train/train.py --config paper --steps 450 --out /work/.cache/runs/makegnn
+    python train/train.py --config paper --steps 450 --out /work/.cache/runs/makegnn --resume
 
-Losses are MODEL.md's: L = L_match + 5 * sum over BCAS layers of L_cls. Data: train/data.py pairs,
-generated on the fly into a shard cache (``--cache``) interleaved with the steps (one core), each
-pair reused ``--reuse`` times on average. Checkpoints (every ``--ckpt-minutes``) hold model,
-optimizer, step, config, RNG states and the log; ``--resume`` continues exactly (the data
-schedule is a function of the step and every pair is a pure function of its index).
+The recipe (train/README.md "The recipe"): each optimizer step accumulates the gradients of
+``--accum`` single pairs, each at its own real point count; loss L_match + CLS_WEIGHT x the mean
+over BCAS layers of L_cls; Adam with per-group learning rates, warmup and a cosine on the global
+step, gradient clipping; the final projection and the attention temperatures reparametrised
+(folded on export); weight EMA. Data: train/data.py pairs in a shard cache (``--cache``), written
+ahead by a second process, each pair reused ``--reuse`` times on average. Every ``--val-every``
+steps: validation on unseen photos against the ratio test plus learning diagnostics
+(train/diagnostics.py), logged to OUT/log.jsonl. Checkpoints (every ``--ckpt-minutes``) hold model,
+optimizer, step, config, RNG states, log, EMA and initial weights; ``--resume`` continues exactly
+(the data schedule is a function of the step and every pair is a pure function of its index).
 """
 
 from __future__ import annotations
@@ -480,7 +485,7 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
                     help="train the final projection as exp(s) (I + delta) (ScaledIdentity)")
     ap.add_argument("--qk-gain", type=float, default=1.0,
                     help="init: multiply attention q/k weights by this (model.init_for_matching)")
-    ap.add_argument("--cross-identity", type=float, default=0.0, metavar="A",
+    ap.add_argument("--cross-identity", type=float, default=24.0, metavar="A",
                     help="init: cross-image attention q/k weights A x identity (soft nearest "
                     "neighbour; model.init_for_matching); 0: PyTorch's init x --qk-gain")
     ap.add_argument("--attn-temp", type=float, default=8.0, metavar="T0",

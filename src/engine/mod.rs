@@ -2,7 +2,7 @@
 //!
 //! One module per model stage, in forward order: [`encoder`], [`ica`] (built on [`attention`]),
 //! [`bcas`] (matchability prediction and sampling), [`mkaca`], [`matching`] (Sinkhorn). The
-//! forward pass follows `shared/design/MODEL.md`; `train/model.py` is its reference.
+//! forward pass follows `docs/model.md`; `train/model.py` is its reference.
 //!
 //! Threading: every parallel loop splits work into chunks fixed by the problem size and runs on
 //! the *current* rayon pool, so outputs are bit-identical for any thread count. Callers choose
