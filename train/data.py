@@ -1,4 +1,4 @@
-"""Training pairs from real photos by random homographies (MODEL.md "Training").
+"""Training pairs from real photos by random homographies (docs/model.md "Training").
 
 Every pair is a pure function of (photo list, pair index, seed, n, size): pair i is generated
 from ``np.random.default_rng([seed, i])``, so a pair cache can be deleted and regenerated

@@ -11,7 +11,7 @@ prints, on validation pairs of the unseen photos (data.VAL_UNSEEN, never trained
 - the matchability predictor's AUC per BCAS layer (matchable vs non-matchable GT points).
 
 train.py logs the same figures (attention entropy, relative change from the run's own initial
-weights, gradient norm per group, AUC) with every validation; ``--plot LOG`` draws them.
+weights, gradient norm per group, AUC) with every validation.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ Every step is one optimizer step over all 8 pairs (gradients accumulated, as tra
 --accum 8), in training mode with BatchNorm statistics frozen after step 10. The pairs are
 training pairs (data seed --seed) cut to their top --n keypoints by SIFT response (GT matches
 whose partner falls outside the cut become ignored). ``--recipe old`` is the recipe of the files
-shipped before this one: one Adam learning rate (--lr, 1e-4 by default here), MODEL.md's loss
+shipped before this one: one Adam learning rate (--lr, 1e-4 by default here), the design's (docs/model.md) loss
 (5 x the sum of the classification terms), no reparametrisation, no clipping.
 Prints and writes (JSON lines) the mean matching loss over the 8 pairs per step, and the
 attention entropy and matchability AUC on the same pairs at the start and the end.
@@ -67,6 +67,7 @@ def main() -> None:
         args.lr = 1e-4 if args.lr == 3e-4 else args.lr
         args.lr_qk_mult, args.lr_bin, args.lr_scale = 1.0, args.lr, args.lr
         args.proj_reparam, args.attn_temp, args.qk_gain, args.clip = False, 0.0, 1.0, 0.0
+        args.cross_identity = 0.0
         args.cls_weight, args.cls_reduce = 5.0, "sum"
     args.lr_temp = args.lr_temp if args.attn_temp > 0 else args.lr
     model_module.SINKHORN_GRAD_ITERS = 10

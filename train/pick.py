@@ -117,7 +117,7 @@ def main() -> None:
     ap.add_argument("--rp", action="store_true",
                     help="also report each candidate's recall at the ratio test's precision over "
                     "train.RP_THRESHOLDS (0.02-0.80) and the threshold that reaches it (what "
-                    "train.py --select r_at_p selects by), from the same forward passes")
+                    "train.py's val_r_at_p), from the same forward passes")
     ap.add_argument("--write", default=None, metavar="LABEL=OUT")
     ap.add_argument("--name", default="makegnn-rootsift")
     ap.add_argument("--version", default=None, help="version metadata of --write")

@@ -46,7 +46,7 @@ from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 EPS = 1e-6
 DEVICE = torch.device("cpu")  # --device
-TRAIN_RATIO = 128 / 1000  # BCAS sampling ratio in training (MODEL.md)
+TRAIN_RATIO = 128 / 1000  # BCAS sampling ratio in training (docs/model.md)
 SERVICE_RATIO = 128 / 2000  # the service's default, used by validation
 MIN_POINTS = 16  # training skips a pair with fewer real keypoints in either image
 
@@ -105,7 +105,7 @@ CLS_WEIGHT, CLS_REDUCE = 1.0, "mean"  # --cls-weight, --cls-reduce
 
 
 def compute_loss(out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
-    """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls). MODEL.md's loss is weight
+    """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls). the design's (docs/model.md) loss is weight
     5 with the sum (30 x one layer's L_cls); the recipe averages the layers at weight 1, so the
     near-chance classification terms no longer swamp the matching loss's gradient."""
     gt0, gt1 = batch["gt_matches0"], batch["gt_matches1"]
@@ -496,7 +496,7 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: none)")
     ap.add_argument("--cls-weight", type=float, default=1.0)
     ap.add_argument("--cls-reduce", choices=["mean", "sum"], default="mean",
-                    help="the classification loss over BCAS layers (MODEL.md: 5 x sum)")
+                    help="the classification loss over BCAS layers (docs/model.md: 5 x sum)")
     ap.add_argument("--init", choices=["matching", "default"], default="matching",
                     help="matching: residual branches zero, final projection 14 x identity "
                          "(model.MaKeGNN.init_for_matching); default: PyTorch's init")

@@ -18,7 +18,7 @@ numpy arrays. torch is never imported unless a tensor is passed in.
 Standalone:
 
     from makegnn_client.hloc import MaKeGNNMatcher
-    matcher = MaKeGNNMatcher({"address": "127.0.0.1:50051", "threshold": 0.2})
+    matcher = MaKeGNNMatcher({"address": "127.0.0.1:50051"})
     pred = matcher(data)
 
 Inside hloc, put this file at hloc/matchers/makegnn.py (hloc loads matchers by module name and
