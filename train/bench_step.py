@@ -2,7 +2,7 @@
 compare their gradients with the f32, fully differentiated step, on the same pairs and weights.
 
     python train/bench_step.py --weights weights/makegnn_rootsift.safetensors \
-        --cache /work/.cache/pairs/n1024_s3_p2 --n 1024 --threads 2 --reps 5
+        --cache train/cache/pairs/n512_s0_p4_d2 --n 1024 --threads 2 --reps 5
 
 Variants: f32 or bf16 autocast (``--amp bf16``) x every Sinkhorn iteration differentiated or only
 the last T (``--sinkhorn-grad-iters T``). Rounds alternate the variants, so machine noise hits

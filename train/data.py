@@ -6,7 +6,7 @@ bit-for-bit, and a resumed training run sees exactly the same data.
 
     # pre-generate a cache (shards of SHARD pairs) ahead of training (optional, train.py also
     # generates shards on the fly, interleaved with the steps):
-    python train/data.py gen --out /work/.cache/pairs/n512_s0 --n 512 --shards 0:40
+    python train/data.py gen --out train/cache/pairs/n512_s0_p4_d2 --n 512 --photos v4 --shards 0:40
 
 Per-sample keys are the model's (kpts0/1 (n,2) pixels, size0/1 (2,) = (W,H), desc0/1 (n,128)
 RootSIFT, scores0/1 (n,) SIFT responses / max) plus gt_matches0 (n,) = index into image 1, -1
@@ -189,7 +189,12 @@ DEBIAN_SUMS = os.path.join(_HERE, "photos_v2.sha256")
 DEBIAN_SETS = {"v2": (DEBIAN_PHOTOS, DEBIAN_SUMS),
                "v3": (DEBIAN_PHOTOS_V3, os.path.join(_HERE, "photos_v3.sha256")),
                "v4": (DEBIAN_PHOTOS_V4, os.path.join(_HERE, "photos_v4.sha256"))}
-PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", "/work/.cache/photos")
+# Everything fetched or generated (photos, pair shards, evaluation sets) lives under one cache
+# root, by default train/cache/ (ignored by git); MAKEGNN_CACHE moves it, MAKEGNN_PHOTOS moves
+# the photos alone.
+CACHE_DIR = os.environ.get("MAKEGNN_CACHE", os.path.join(_HERE, "cache"))
+PAIRS_DIR = os.path.join(CACHE_DIR, "pairs")
+PHOTO_DIR = os.environ.get("MAKEGNN_PHOTOS", os.path.join(CACHE_DIR, "photos"))
 PHOTO_SETS = ("v1", "v2", "v3", "v4")
 PHOTO_MAX_SIDE = 1600  # fetched photos are downscaled (INTER_AREA) so that the long side <= this
 
@@ -666,9 +671,14 @@ VAL_SEED_OFFSET = 1_000_003  # train.py --seed S validates on pairs of data seed
 def val_cache(n: int, val_seed: int, kind: str = "v1") -> str:
     """Shard dir of validation pairs (photo set v1, or VAL_UNSEEN's photos), named after the
     training seed they belong to: seed 1's (val seed 1000004) at n = 512 are
-    /work/.cache/pairs/n512_s1_val (n512_s1_val_unseen)."""
-    return f"/work/.cache/pairs/n{n}_s{val_seed - VAL_SEED_OFFSET}_val" + (
+    PAIRS_DIR/n512_s1_val (n512_s1_val_unseen)."""
+    return f"{PAIRS_DIR}/n{n}_s{val_seed - VAL_SEED_OFFSET}_val" + (
         "_unseen" if kind == "unseen" else "")
+
+
+def train_cache(n: int, seed: int, photo_set: str) -> str:
+    """Shard dir of training pairs (train.py's default --cache)."""
+    return f"{PAIRS_DIR}/n{n}_s{seed}_p{photo_set[1:]}_d{DATA_VERSION}"
 
 
 def shard_path(cache: str, s: int) -> str:
@@ -695,16 +705,37 @@ def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str
     return path
 
 
+def shard_ready(cache: str, s: int, seed: int, n: int) -> bool:
+    """Whether shard s exists, was made with these parameters and reads (a shard another process
+    is renaming into place, or a damaged one, is not ready)."""
+    path = shard_path(cache, s)
+    if not os.path.exists(path):
+        return False
+    try:
+        with np.load(path) as z:
+            return list(z["meta"]) == [seed, n, SHARD, DATA_VERSION]
+    except (OSError, ValueError, KeyError):
+        return False
+
+
 def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None = None) -> dict:
     """Load shard s, generating it first when missing or made with other parameters."""
     path = shard_path(cache, s)
-    if os.path.exists(path):
+    if shard_ready(cache, s, seed, n):
         z = np.load(path)
-        if list(z["meta"]) == [seed, n, SHARD, DATA_VERSION]:
-            return {k: z[k] for k in z.files}
+        return {k: z[k] for k in z.files}
     write_shard(cache, s, photos if photos is not None else train_photos(), seed, n)
     z = np.load(path)
     return {k: z[k] for k in z.files}
+
+
+def load_pairs(cache: str, seed: int, n: int, count: int, photos: list[str]) -> list[dict]:
+    """The first ``count`` pairs of a shard cache (shards generated when missing), one dict each."""
+    out: list[dict] = []
+    for s in range((count + SHARD - 1) // SHARD):
+        sh = load_shard(cache, s, seed, n, photos)
+        out += [{k: sh[k][j] for k in ARRAY_KEYS} for j in range(SHARD)]
+    return out[:count]
 
 
 def stats(p: dict) -> dict:

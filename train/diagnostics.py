@@ -170,16 +170,6 @@ def summarise_entropy(ent: dict[str, float]) -> dict[str, float]:
     return {k: float(np.mean(v)) for k, v in sorted(acc.items())}
 
 
-def val_pairs(n: int, count: int, seed: int = 1_000_004, kind: str = "unseen") -> list[dict]:
-    cache = D.val_cache(n, seed, kind)
-    photos = D.val_photos(kind)
-    out: list[dict] = []
-    for s in range((count + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(cache, s, seed, n, photos)
-        out += [{k: sh[k][j] for k in D.ARRAY_KEYS} for j in range(D.SHARD)]
-    return out[:count]
-
-
 def init_reference(model: MaKeGNN, seed: int = 0) -> dict[str, torch.Tensor]:
     torch.manual_seed(seed)
     ref = MaKeGNN(model.cfg)
@@ -199,7 +189,8 @@ def main() -> None:
     from eval import load_any
 
     model = load_any(args.weights)
-    pairs = val_pairs(args.n, args.pairs, args.val_seed)
+    pairs = D.load_pairs(D.val_cache(args.n, args.val_seed, "unseen"), args.val_seed, args.n,
+                         args.pairs, D.val_photos("unseen"))
     res = forward_diagnostics(model, pairs, args.ratio)
     res["entropy_by_block"] = summarise_entropy(res["attention_entropy"])
     res["groups"] = group_norms(model.state_dict(), init_reference(model))

@@ -1,7 +1,7 @@
 """Evaluate MaKeGNN weights against NN + ratio test and mutual NN on the same RootSIFT features.
 
-    python train/eval.py --weights /work/.cache/runs/makegnn/latest.safetensors \
-        --md /work/.cache/runs/makegnn/eval.md --plot /work/.cache/runs/makegnn/eval.png
+    python train/eval.py --weights train/runs/makegnn/latest.safetensors \
+        --md train/runs/makegnn/eval.md --plot train/runs/makegnn/eval.png
 
 Sets (reported separately): (a) ``holdout``: random-homography warps of the held-out photos
 (data.HOLDOUT, fixed seed, --holdout-pairs pairs, 1024 keypoints, no padding); (b) ``graf``:
@@ -121,7 +121,7 @@ def feats(gray: np.ndarray, n: int) -> dict:
 
 
 def holdout_set(count: int, n: int, seed: int = 100) -> list[dict]:
-    cache = f"/work/.cache/pairs/eval_holdout_n{n}_s{seed}_c{count}.pt"
+    cache = f"{D.PAIRS_DIR}/eval_holdout_n{n}_s{seed}_c{count}.pt"
     if os.path.exists(cache):
         return torch.load(cache, weights_only=False)
     photos = D.holdout_photos()

@@ -72,9 +72,9 @@ def main() -> None:
     args.lr_temp = args.lr_temp if args.attn_temp > 0 else args.lr
     model_module.SINKHORN_GRAD_ITERS = 10
     T.set_loss_weights(args)
-    cache = args.cache or f"/work/.cache/pairs/n512_s{args.seed}_p4_d{D.DATA_VERSION}"
-    sh = D.load_shard(cache, 0, args.seed, 512, D.train_photos(photo_set="v4"))
-    pairs = [cut({k: sh[k][j] for k in D.ARRAY_KEYS}, args.n) for j in range(args.pairs)]
+    cache = args.cache or D.train_cache(512, args.seed, "v4")
+    pairs = [cut(p, args.n) for p in D.load_pairs(cache, args.seed, 512, args.pairs,
+                                                   D.train_photos(photo_set="v4"))]
     model = T.build_model(args, T.make_config("paper"))
     opt = T.build_optimizer(model, args)
     model.train()

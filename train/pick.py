@@ -52,15 +52,6 @@ def load_candidate(spec: str) -> MaKeGNN:
     return load_any(spec).eval()
 
 
-def val_pairs(cache: str, seed: int, count: int, n: int, kind: str = "v1") -> list[dict]:
-    photos = D.val_photos(kind)
-    out: list[dict] = []
-    for s in range((count + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(cache, s, seed, n, photos)
-        out += [{k: sh[k][j] for k in D.ARRAY_KEYS} for j in range(D.SHARD)]
-    return out[:count]
-
-
 @torch.no_grad()
 def projected(model: MaKeGNN, pairs: list[dict], ratio: float) -> list[tuple]:
     """Per pair: the final projections (mA, mB) and the GT, from one forward pass: everything the
@@ -127,7 +118,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.cache is None:
         args.cache = D.val_cache(args.n, args.val_seed, args.val_photos)
-    pairs = val_pairs(args.cache, args.val_seed, args.val_pairs, args.n, args.val_photos)
+    pairs = D.load_pairs(args.cache, args.val_seed, args.n, args.val_pairs,
+                         D.val_photos(args.val_photos))
     base = T.ratio_test_val(pairs)
     bp, br = base["val_ratio_precision"], base["val_ratio_recall"]
     print(f"{len(pairs)} validation pairs (seed {args.val_seed}, photos {args.val_photos}), "

@@ -1,7 +1,7 @@
 """Train MaKeGNN (or the SuperGlue-config baseline) on random-homography pairs, on CPU.
 
-    python train/train.py --config paper --steps 450 --out /work/.cache/runs/makegnn
-    python train/train.py --config paper --steps 450 --out /work/.cache/runs/makegnn --resume
+    python train/train.py --config paper --steps 450 --out train/runs/makegnn
+    python train/train.py --config paper --steps 450 --out train/runs/makegnn --resume
 
 The recipe (train/README.md "The recipe"): each optimizer step accumulates the gradients of
 ``--accum`` single pairs, each at its own real point count; loss L_match + CLS_WEIGHT x the mean
@@ -172,23 +172,14 @@ class Pool:
                                 daemon=True)
         self.proc.start()
 
-    def _valid(self, s: int) -> bool:
-        path = D.shard_path(self.args.cache, s)
-        if not os.path.exists(path):
-            return False
-        try:
-            with np.load(path) as z:
-                return list(z["meta"]) == [self.args.seed, self.args.n, D.SHARD, D.DATA_VERSION]
-        except Exception:  # a shard being renamed into place, or damaged: not ready
-            return False
-
     def ensure(self, step: int) -> None:
         while len(self.shards) < self.shards_at(step):
             s = len(self.shards)
             t = time.time()
             if self.proc is not None:
-                while not self._valid(s):
-                    if not self.proc.is_alive() and not self._valid(s):
+                a = self.args
+                while not D.shard_ready(a.cache, s, a.seed, a.n):
+                    if not self.proc.is_alive() and not D.shard_ready(a.cache, s, a.seed, a.n):
                         raise RuntimeError("the pair generator process died")
                     time.sleep(0.2)
                 self.wait_time += time.time() - t
@@ -550,7 +541,7 @@ def main() -> None:
                     help="data seed of the validation pairs (made from data.VAL_UNSEEN's "
                     "photos, never trained on, whatever the training set)")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "/work/.cache/pairs/n{n}_s{seed}_p{set}_d{DATA_VERSION})")
+                    "data.train_cache: PAIRS_DIR/n{n}_s{seed}_p{set}_d{DATA_VERSION})")
     ap.add_argument("--init-shards", type=int, default=4)
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
     ap.add_argument("--gen-process", action=argparse.BooleanOptionalAction, default=True,
@@ -577,8 +568,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
     if args.cache is None:
-        args.cache = f"/work/.cache/pairs/n{args.n}_s{args.seed}_p{args.photos[1:]}" \
-            f"_d{D.DATA_VERSION}"
+        args.cache = D.train_cache(args.n, args.seed, args.photos)
     os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "checkpoint.pt")
     log_path = os.path.join(args.out, "log.jsonl")
@@ -616,11 +606,7 @@ def main() -> None:
     pool = Pool(args, photos)
     val_cache = D.val_cache(args.val_n, args.val_seed, "unseen")
     val_photos = D.val_photos("unseen")
-    val_pairs: list[dict] = []
-    for s in range((args.val_pairs + D.SHARD - 1) // D.SHARD):
-        sh = D.load_shard(val_cache, s, args.val_seed, args.val_n, val_photos)
-        val_pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
-    val_pairs = val_pairs[: args.val_pairs]
+    val_pairs = D.load_pairs(val_cache, args.val_seed, args.val_n, args.val_pairs, val_photos)
     if args.gen_process:
         pool.start_generator()
     best_path = os.path.join(args.out, "best.safetensors")
@@ -639,11 +625,11 @@ def main() -> None:
             dg = forward_diagnostics(m, val_pairs[:8], SERVICE_RATIO, args.sinkhorn_iters)
             row["attn_entropy"] = summarise_entropy(dg["attention_entropy"])
             row["matchability_auc"] = dg["matchability_auc"]
+            plain = plain_copy(m)
             row["rel_change"] = {g: r["rel_change"] if r["rel_change"] == r["rel_change"]
                                  else r["change_rms"]
-                                 for g, r in group_norms(plain_copy(m).state_dict(),
-                                                         init_state).items()}
-            fp = plain_copy(m).final_proj.weight.detach()
+                                 for g, r in group_norms(plain.state_dict(), init_state).items()}
+            fp = plain.final_proj.weight.detach()
             row["proj_scale"] = float(torch.diagonal(fp).mean())
             row["bin_score"] = float(m.bin_score.detach()[0])
             temps: dict[str, list[float]] = {}
