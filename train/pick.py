@@ -72,7 +72,7 @@ def projected(model: MaKeGNN, pairs: list[dict], ratio: float) -> list[tuple]:
 
 @torch.no_grad()
 def dustbin_counts(proj: list[tuple], z: float, threshold: float = 0.2) -> dict:
-    """Validation counts (as ``train.validate``) with the dustbin score set to z."""
+    """Validation counts (as ``train.validate_sweep`` counts) with the dustbin score set to z."""
     c = p = g = n = 0
     for md0, md1, gt0, gt1 in proj:
         log_p = M.optimal_matching(md0, md1, md0.new_tensor([z]), 100)

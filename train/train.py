@@ -261,12 +261,6 @@ def validate_sweep(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
                 "val_matches": n / max(1, len(pairs))} for t, (c, p, g, n) in acc.items()}
 
 
-def validate(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
-             threshold: float = DEFAULT_THRESHOLD) -> dict:
-    """``validate_sweep`` at one threshold."""
-    return validate_sweep(model, pairs, ratio, sinkhorn_iters, [threshold])[threshold]
-
-
 RP_THRESHOLDS = [round(0.02 + 0.01 * i, 2) for i in range(79)]  # 0.02 ... 0.80
 
 
@@ -284,7 +278,7 @@ def recall_at_precision(sweep: dict, precision: float) -> tuple[float, float | N
 
 def validate_rp(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
                 ratio_precision: float, threshold: float = DEFAULT_THRESHOLD) -> dict:
-    """``validate`` at ``threshold`` plus the recall at the ratio test's precision over
+    """``validate_sweep`` at ``threshold`` plus the recall at the ratio test's precision over
     RP_THRESHOLDS (val_r_at_p, val_r_at_p_threshold), from the same forward passes."""
     sweep = validate_sweep(model, pairs, ratio, sinkhorn_iters,
                            sorted({threshold, *RP_THRESHOLDS}))
@@ -293,7 +287,7 @@ def validate_rp(model, pairs: list[dict], ratio: float, sinkhorn_iters: int,
 
 
 def ratio_test_val(pairs: list[dict], ratio: float = 0.8) -> dict:
-    """NN + ratio test on the validation pairs, counted as ``validate`` counts the model (both
+    """NN + ratio test on the validation pairs, counted as ``validate_sweep`` counts the model (both
     directions, predictions on ignored points left out): the baseline the model has to beat on
     the training distribution, logged once so selection never needs the held-out sets."""
     c = p = g = 0
@@ -316,9 +310,8 @@ def export_snapshot(path: str, model, name: str, train_steps: int) -> None:
 class WeightEMA:
     """Exponential moving average of the floating-point state (parameters and BatchNorm
     statistics): ema <- decay * ema + (1 - decay) * current after every optimizer step, starting
-    from the weights training starts (or resumes without an average) from. Batch-1/2 Adam wanders
-    around the basin it is in; the average of its recent iterates sits nearer the floor
-    (train/README.md: a plain average of two snapshots beat both on validation)."""
+    from the weights training starts (or resumes without an average) from. Validated beside the
+    raw weights; while the weights still move fast it lags them (train/README.md "Diagnostics")."""
 
     def __init__(self, model: torch.nn.Module, decay: float):
         self.decay = decay
