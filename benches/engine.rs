@@ -11,7 +11,9 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use makegnn::engine::weights::random_weights;
-use makegnn::engine::{ImageInput, MatchOptions, Model, ModelConfig, SinkhornKind, Workspace};
+use makegnn::engine::{
+    ImageInput, MatchOptions, Model, ModelConfig, Never, SinkhornKind, Workspace,
+};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -294,8 +296,11 @@ fn main() {
                     for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
                         let mut ts = Vec::new();
                         for _ in 0..3 {
-                            let out =
-                                pool.install(|| model.forward_unchecked(&mut ws, &a, &b, &o, kind));
+                            let out = pool
+                                .install(|| {
+                                    model.forward_unchecked(&mut ws, &a, &b, &o, kind, &Never)
+                                })
+                                .expect("never interrupted");
                             ts.push(out.times.matching.as_secs_f64() * 1e3);
                             matches = out.matches0.clone();
                         }

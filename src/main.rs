@@ -87,10 +87,13 @@ struct ServeArgs {
     /// Most keypoints per image.
     #[arg(long, env = "MAKEGNN_MAX_KEYPOINTS", default_value_t = Limits::default().max_keypoints_per_image)]
     max_keypoints: usize,
-    /// Admission bound: most keypoints (both images) admitted and not yet answered (queued or
-    /// being computed).
+    /// Admission bound: most cost admitted and not yet answered (queued or being computed), in
+    /// keypoint units: both images' keypoints plus a thousandth of that per Sinkhorn iteration.
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_KEYPOINTS", default_value_t = Limits::default().max_queued_keypoints)]
     max_queued_keypoints: usize,
+    /// Largest Sinkhorn iteration budget a request may ask for (at most 10000).
+    #[arg(long, env = "MAKEGNN_MAX_SINKHORN_ITERATIONS", default_value_t = Limits::default().max_sinkhorn_iterations)]
+    max_sinkhorn_iterations: usize,
     /// Admission bound: most requests admitted and not yet answered (queued or being computed).
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_REQUESTS", default_value_t = Limits::default().max_queued_requests)]
     max_queued_requests: usize,
@@ -288,6 +291,7 @@ fn serve(a: ServeArgs) -> ExitCode {
             max_queue_delay: a.max_queue_delay,
             stream_window: a.stream_window,
             max_message_bytes: a.max_message_bytes,
+            max_sinkhorn_iterations: a.max_sinkhorn_iterations,
             ..Limits::default()
         },
         drain_timeout: a.drain_timeout,
@@ -309,7 +313,7 @@ fn serve(a: ServeArgs) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    rt.block_on(async move {
+    let code = rt.block_on(async move {
         let server = match service::start(cfg, model).await {
             Ok(s) => s,
             Err(e) => {
@@ -346,7 +350,11 @@ fn serve(a: ServeArgs) -> ExitCode {
             tracing::warn!(abandoned = report.abandoned, "drain timed out");
         }
         ExitCode::SUCCESS
-    })
+    });
+    // A worker still inside a forward holds a blocking task of the runtime; do not wait for it
+    // (the shutdown has already bounded that wait).
+    rt.shutdown_timeout(Duration::from_millis(100));
+    code
 }
 
 fn main() -> ExitCode {

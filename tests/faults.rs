@@ -8,7 +8,9 @@ mod server;
 
 use common::{load_model, Cases};
 use makegnn::client::{proto, Client};
-use makegnn::engine::{EngineError, ImageInput, MatchOptions, MatchOutput, Model, Workspace};
+use makegnn::engine::{
+    EngineError, ImageInput, Interrupt, MatchOptions, MatchOutput, Model, Workspace,
+};
 use makegnn::service::Backend;
 use server::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -36,16 +38,17 @@ impl Backend for PanicOn {
         a: &ImageInput,
         b: &ImageInput,
         opts: &MatchOptions,
+        stop: &dyn Interrupt,
     ) -> Result<MatchOutput, EngineError> {
         if let Ok(mut t) = self.threads.lock() {
             t.push(std::thread::current().id());
         }
         if a.width == POISON_WIDTH {
             // Scribble on the workspace first, as a crash half-way through a forward would.
-            let _ = self.model.forward(ws, a, b, opts);
+            let _ = self.model.forward_interruptible(ws, a, b, opts, stop);
             panic!("injected engine fault");
         }
-        self.model.forward(ws, a, b, opts)
+        self.model.forward_interruptible(ws, a, b, opts, stop)
     }
 }
 
@@ -289,12 +292,13 @@ impl Backend for Gated {
         a: &ImageInput,
         b: &ImageInput,
         opts: &MatchOptions,
+        stop: &dyn Interrupt,
     ) -> Result<MatchOutput, EngineError> {
         self.entered.fetch_add(1, Ordering::SeqCst);
         if let Ok(rx) = self.gate.lock() {
             let _ = rx.recv_timeout(Duration::from_secs(20));
         }
-        self.model.forward(ws, a, b, opts)
+        self.model.forward_interruptible(ws, a, b, opts, stop)
     }
 }
 

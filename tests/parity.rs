@@ -5,7 +5,7 @@
 mod common;
 
 use common::{load_model, Cases};
-use makegnn::engine::{MatchOptions, MatchOutput, Model, SinkhornKind, Workspace};
+use makegnn::engine::{MatchOptions, MatchOutput, Model, Never, SinkhornKind, Workspace};
 
 fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     assert_eq!(got.len(), want.len());
@@ -39,13 +39,31 @@ fn run_case(
     model.validate_image("image0", &a).unwrap();
     model.validate_image("image1", &b).unwrap();
     let mut ws = Workspace::default();
-    model.forward_unchecked(&mut ws, &a, &b, opts, kind)
+    model
+        .forward_unchecked(&mut ws, &a, &b, opts, kind, &Never)
+        .unwrap()
 }
 
-fn check_model(name: &str) {
+/// Whether row `i` or column `j` of the reference plan (log P, (m+1) x (n+1)) has its best two
+/// real entries within `eps`.
+fn near_tie(lp: &[f32], m: usize, n: usize, i: usize, j: usize, eps: f32) -> bool {
+    let gap = |vals: Vec<f32>| {
+        let mut v = vals;
+        v.sort_by(|a, b| b.total_cmp(a));
+        v.len() < 2 || v[0] - v[1] < eps
+    };
+    let w = n + 1;
+    gap((0..n).map(|c| lp[i * w + c]).collect()) || gap((0..m).map(|r| lp[r * w + j]).collect())
+}
+
+/// Every case of a fixture model against the reference, with both Sinkhorn implementations;
+/// returns how many cases the scaling form handed to the log-domain iteration. With
+/// `tie_eps > 0`, a match may differ where the reference's plan has a near-tie (`near_tie`).
+fn check_model(name: &str, min_cases: usize, score_tol: f64, tie_eps: f32) -> usize {
     let model = load_model(name);
     let cases = Cases::load(name);
-    assert!(cases.names.len() >= 10, "{name}: too few cases");
+    assert!(cases.names.len() >= min_cases, "{name}: too few cases");
+    let mut fell_back = 0;
     for case in &cases.names {
         let mut opts = cases.options(case);
         opts.keep_intermediates = true;
@@ -53,6 +71,7 @@ fn check_model(name: &str) {
         opts.sinkhorn_tol = 0.0;
         for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
             let out = run_case(&model, &cases, case, &opts, kind);
+            fell_back += (kind == SinkhornKind::Scaling && out.sinkhorn_log_domain) as usize;
             let tag = format!("{name}/{case}/{kind:?}");
             let want_m0: Vec<i32> = cases
                 .i64s(&format!("{case}.out.matches0"))
@@ -64,12 +83,47 @@ fn check_model(name: &str) {
                 .iter()
                 .map(|&v| v as i32)
                 .collect();
-            assert_eq!(out.matches0, want_m0, "{tag}: matches0");
-            assert_eq!(out.matches1, want_m1, "{tag}: matches1");
-            let e = max_abs(&out.scores0, &cases.f32s(&format!("{case}.out.mscores0")));
-            assert!(e < 1e-4, "{tag}: scores0 off by {e}");
-            let e = max_abs(&out.scores1, &cases.f32s(&format!("{case}.out.mscores1")));
-            assert!(e < 1e-4, "{tag}: scores1 off by {e}");
+            let (mut s0, mut w0) = (
+                out.scores0.clone(),
+                cases.f32s(&format!("{case}.out.mscores0")),
+            );
+            let (mut s1, mut w1) = (
+                out.scores1.clone(),
+                cases.f32s(&format!("{case}.out.mscores1")),
+            );
+            if tie_eps > 0.0 && out.matches0 != want_m0 {
+                // Only where the reference's own plan is a near-tie may f32 rounding decide
+                // otherwise; those rows and columns are left out of the score comparison.
+                let lp = cases.f32s(&format!("{case}.log_p"));
+                let (m, n) = (want_m0.len(), want_m1.len());
+                for i in 0..m {
+                    let (a, b) = (out.matches0[i], want_m0[i]);
+                    if a == b {
+                        continue;
+                    }
+                    for j in [a, b].into_iter().filter(|&j| j >= 0) {
+                        assert!(
+                            near_tie(&lp, m, n, i, j as usize, tie_eps),
+                            "{tag}: row {i} matched {a}, reference {b}, no near-tie"
+                        );
+                        s1[j as usize] = 0.0;
+                        w1[j as usize] = 0.0;
+                    }
+                    (s0[i], w0[i]) = (0.0, 0.0);
+                }
+                for j in 0..n {
+                    if out.matches1[j] != want_m1[j] {
+                        (s1[j], w1[j]) = (0.0, 0.0);
+                    }
+                }
+            } else {
+                assert_eq!(out.matches0, want_m0, "{tag}: matches0");
+                assert_eq!(out.matches1, want_m1, "{tag}: matches1");
+            }
+            let e = max_abs(&s0, &w0);
+            assert!(e < score_tol, "{tag}: scores0 off by {e}");
+            let e = max_abs(&s1, &w1);
+            assert!(e < score_tol, "{tag}: scores1 off by {e}");
             let tol_g = if model.config().is_superglue() {
                 1e-4
             } else {
@@ -118,16 +172,32 @@ fn check_model(name: &str) {
             }
         }
     }
+    fell_back
 }
 
 #[test]
 fn makegnn_matches_reference() {
-    check_model("tiny_makegnn");
+    check_model("tiny_makegnn", 10, 1e-4, 0.0);
 }
 
 #[test]
 fn superglue_config_matches_reference() {
-    check_model("tiny_superglue");
+    check_model("tiny_superglue", 10, 1e-4, 0.0);
+}
+
+/// Sharp scores (a final projection 7.5x the other fixtures'): the scaling form leaves the f32
+/// range and the vectorised log-domain iteration takes over, with the reference's matches.
+/// Scores agree to 1e-3: the potentials grow with |Z| (hundreds here), and exp(Z + u + v)
+/// keeps f32's absolute precision of such sums, about 1e-4 relative. So sharp a plan is still
+/// far from converged after 100 iterations and splits some points evenly between two partners;
+/// there (log P within 1e-3 of the runner-up in the reference) either partner is accepted.
+#[test]
+fn sharp_scores_fall_back_to_the_log_domain_with_the_reference_matches() {
+    let fell_back = check_model("tiny_makegnn_sharp", 6, 1e-3, 1e-3);
+    assert!(
+        fell_back >= 3,
+        "only {fell_back} sharp cases left the scaling form"
+    );
 }
 
 /// Early stopping (the production default) gives the reference's matches.

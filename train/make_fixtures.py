@@ -2,7 +2,9 @@
 
     python train/make_fixtures.py [--out tests/fixtures] [--check]
 
-Writes, for a small random MaKeGNN model and a small random SuperGlue-config model:
+Writes, for a small random MaKeGNN model, a small random SuperGlue-config model, and a small
+MaKeGNN model with a sharp final projection (scores far beyond the scaling-form Sinkhorn's f32
+range, as signed descriptors under a well-trained projection give: the engine's log-domain path):
   <name>.safetensors        the weights, in the engine's format (docs/weights.md)
   <name>_cases.safetensors  inputs, options and every intermediate the Rust tests compare.
 With --check it regenerates into a temporary folder and fails if any committed tensor differs
@@ -27,7 +29,7 @@ from model import Config, MaKeGNN
 torch.use_deterministic_algorithms(True)
 
 
-def randomize(model: MaKeGNN, gen: torch.Generator) -> None:
+def randomize(model: MaKeGNN, gen: torch.Generator, proj_scale: float = 6.0) -> None:
     """Give every BatchNorm non-trivial statistics so that folding is exercised."""
     for mod in model.modules():
         if isinstance(mod, torch.nn.BatchNorm1d):
@@ -44,7 +46,8 @@ def randomize(model: MaKeGNN, gen: torch.Generator) -> None:
         if hasattr(mod, "lins") and isinstance(mod.lins, torch.nn.ModuleList):
             mod.lins[-1].weight.data.mul_(0.3)
     dim = model.cfg.descriptor_dim
-    model.final_proj.weight.data.copy_(6 * torch.eye(dim) + 0.05 * torch.randn(dim, dim, generator=gen))
+    model.final_proj.weight.data.copy_(proj_scale * torch.eye(dim)
+                                       + 0.05 * torch.randn(dim, dim, generator=gen))
     model.bin_score.data.fill_(0.5)
 
 
@@ -134,27 +137,33 @@ def case_tensors(name: str, pair: dict, opts: dict, out: dict, large: bool) -> d
     return {k: v.detach().clone().contiguous() for k, v in t.items()}
 
 
+TINY = Config(descriptor_dim=32, heads=4, ica_layers=2, bcas_layers=2,
+              encoder_channels=[16, 32], encoder_scores=False)
+# name -> (config, final projection scale, cases (None: all))
 MODELS = {
-    "tiny_makegnn": Config(descriptor_dim=32, heads=4, ica_layers=2, bcas_layers=2,
-                           encoder_channels=[16, 32], encoder_scores=False),
-    "tiny_superglue": Config(descriptor_dim=32, heads=4, ica_layers=3, bcas_layers=0,
-                             encoder_channels=[16, 32], encoder_scores=True),
+    "tiny_makegnn": (TINY, 6.0, None),
+    "tiny_superglue": (Config(descriptor_dim=32, heads=4, ica_layers=3, bcas_layers=0,
+                              encoder_channels=[16, 32], encoder_scores=True), 6.0, None),
+    "tiny_makegnn_sharp": (TINY, 45.0, {"basic", "unequal", "explicit_k", "duplicates",
+                                        "one_point", "ratio"}),
 }
 
 
 def generate(outdir: str, with_large: bool = True) -> None:
     os.makedirs(outdir, exist_ok=True)
-    for mi, (mname, cfg) in enumerate(MODELS.items()):
+    for mi, (mname, (cfg, proj_scale, only)) in enumerate(MODELS.items()):
         gen = torch.Generator().manual_seed(1234 + mi)
         torch.manual_seed(1234 + mi)
         model = MaKeGNN(cfg)
-        randomize(model, gen)
+        randomize(model, gen, proj_scale)
         model.eval()
         save_model(model, os.path.join(outdir, f"{mname}.safetensors"), name=mname, version="test")
         tensors: dict[str, torch.Tensor] = {}
         names = []
         for ci, (cname, m, n, opts, extra) in enumerate(CASES):
             large = cname in LARGE
+            if only is not None and cname not in only:
+                continue
             if large and (not with_large or cfg.bcas_layers == 0):
                 continue  # the SuperGlue config's 10k case would need a 4x10k^2 attention fixture
             pgen = torch.Generator().manual_seed(100 * mi + ci)

@@ -9,6 +9,7 @@
 //! - the merge projection is folded into the first MLP layer (W1b * Wm), and BatchNorm too.
 
 use super::error::WeightsError;
+use super::interrupt::Interrupt;
 use super::linalg::{gemm_nn, gemm_nt, relu, Linear, ROW_CHUNK};
 use super::nn::{load_bn, load_linear, with_scratch};
 use super::simd;
@@ -120,7 +121,9 @@ impl Propagation {
             + nx * 2.0 * d * d)
     }
 
-    /// `out[nx x D] = G(x, y, w)`. `y = None` means self attention (y = x, w = 1).
+    /// `out[nx x D] = G(x, y, w)`. `y = None` means self attention (y = x, w = 1). Once `stop`
+    /// fires, the remaining query blocks are skipped and `out` is meaningless (the caller
+    /// checks `stop` before using it).
     pub fn forward(
         &self,
         x: &[f32],
@@ -128,6 +131,7 @@ impl Propagation {
         y: Option<Keys<'_>>,
         out: &mut [f32],
         bufs: &mut AttnBufs,
+        stop: &dyn Interrupt,
     ) {
         let dim = self.dim;
         let att = grow(&mut bufs.att, nx * dim);
@@ -148,6 +152,7 @@ impl Propagation {
                     dim,
                     self.heads,
                     att,
+                    stop,
                 );
             }
             Some((y, ny, w)) => {
@@ -165,7 +170,21 @@ impl Propagation {
                             }
                         });
                 }
-                attend(q, dim, 0, kv, 2 * dim, 0, dim, nx, ny, dim, self.heads, att);
+                attend(
+                    q,
+                    dim,
+                    0,
+                    kv,
+                    2 * dim,
+                    0,
+                    dim,
+                    nx,
+                    ny,
+                    dim,
+                    self.heads,
+                    att,
+                    stop,
+                );
             }
         }
         self.post(x, att, nx, out);
@@ -210,7 +229,8 @@ impl Propagation {
 
 /// Multi-head attention `out[nx x D] = softmax(Q K^T) V` per head (Q pre-scaled).
 /// `q` rows have stride `qs` with Q at column `qo`; `kv` rows have stride `kvs` with K at column
-/// `ko` and V at column `vo`. Heads are contiguous channel blocks of width D / H.
+/// `ko` and V at column `vo`. Heads are contiguous channel blocks of width D / H. Each query
+/// block first polls `stop` and is skipped once it has fired.
 #[allow(clippy::too_many_arguments)]
 fn attend(
     q: &[f32],
@@ -225,6 +245,7 @@ fn attend(
     dim: usize,
     heads: usize,
     out: &mut [f32],
+    stop: &dyn Interrupt,
 ) {
     let d = dim / heads;
     let bk = ny.min(BK);
@@ -232,6 +253,9 @@ fn attend(
         .par_chunks_mut(BQ * dim)
         .enumerate()
         .for_each(|(c, oc)| {
+            if stop.interrupted() {
+                return;
+            }
             let r0 = c * BQ;
             let nq = oc.len() / dim;
             with_scratch(BQ * bk + 2 * BQ, |s| {

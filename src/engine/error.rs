@@ -1,4 +1,4 @@
-//! Error types of the engine: loading weights and checking inputs.
+//! Error types of the engine: loading weights, checking inputs, interrupted forwards.
 
 use thiserror::Error;
 
@@ -36,11 +36,14 @@ pub enum WeightsError {
     Unexpected(String),
 }
 
-/// A request the engine cannot compute. `field` names the offending input.
+/// A forward that did not produce an answer. `field` names the offending input.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum EngineError {
     #[error("invalid {field}: {reason}")]
     InvalidInput { field: String, reason: String },
+    /// The caller's [`crate::engine::Interrupt`] fired; the caller knows why.
+    #[error("the forward was interrupted")]
+    Interrupted,
 }
 
 impl EngineError {

@@ -2,6 +2,7 @@
 
 use super::attention::{AttnBufs, Propagation};
 use super::error::WeightsError;
+use super::interrupt::Interrupt;
 use super::weights::Tensors;
 
 #[derive(Clone, Debug)]
@@ -30,13 +31,14 @@ impl IcaLayer {
         t0: &mut [f32],
         t1: &mut [f32],
         bufs: &mut AttnBufs,
+        stop: &dyn Interrupt,
     ) {
-        self.self_attn.forward(f0, n0, None, t0, bufs);
-        self.self_attn.forward(f1, n1, None, t1, bufs);
+        self.self_attn.forward(f0, n0, None, t0, bufs, stop);
+        self.self_attn.forward(f1, n1, None, t1, bufs, stop);
         self.cross_attn
-            .forward(t0, n0, Some((t1, n1, None)), f0, bufs);
+            .forward(t0, n0, Some((t1, n1, None)), f0, bufs, stop);
         self.cross_attn
-            .forward(t1, n1, Some((t0, n0, None)), f1, bufs);
+            .forward(t1, n1, Some((t0, n0, None)), f1, bufs, stop);
     }
 
     pub fn flops(&self, n0: usize, n1: usize) -> f64 {

@@ -1,16 +1,19 @@
 //! Optimal matching: final projection, dustbin-augmented score matrix, Sinkhorn, and mutual
 //! nearest-neighbour extraction with a threshold.
 //!
-//! Sinkhorn runs in the scaling (exp) domain: with K_ij = exp(Z_ij - max_j Z_ij) stored in place
-//! of Z, one iteration is one fused pass over K (row dot product for the row scale, then the
-//! scaled row accumulated into per-chunk column sums), so the (M+1) x (N+1) matrix is read once
-//! per iteration. It is exactly the log-domain algorithm of MODEL.md, reparametrised
-//! (a_i = exp(u_i + r_i), b_j = exp(v_j)). It stops early once every row marginal is within
-//! `sinkhorn_tol`; if any scale leaves the f32 range (an underflowed column, say) it falls back
-//! to the log-domain iteration on a recomputed Z.
+//! Sinkhorn first runs in the scaling (exp) domain: with K_ij = exp(Z_ij - max_j Z_ij) stored in
+//! place of Z, one iteration is one fused pass over K (row dot product for the row scale, then
+//! the scaled row accumulated into per-chunk column sums), so the (M+1) x (N+1) matrix is read
+//! once per iteration. It is exactly the log-domain algorithm of docs/model.md, reparametrised
+//! (a_i = exp(u_i + r_i), b_j = exp(v_j)). When a scale leaves the f32 range (a column whose
+//! every entry underflows: sharp scores, signed descriptors) it switches to the log-domain
+//! iteration on a recomputed Z, vectorised the same way (row and column log-sum-exps with the
+//! SIMD exp, two exps per entry per iteration). Both stop early once every row marginal is
+//! within `sinkhorn_tol`, and both poll the caller's [`Interrupt`] once per iteration.
 
 use super::attention::grow;
-use super::error::WeightsError;
+use super::error::{EngineError, WeightsError};
+use super::interrupt::Interrupt;
 use super::linalg::{gemm_nt, Linear};
 use super::nn::load_linear;
 use super::simd;
@@ -135,7 +138,8 @@ impl Matcher {
         threshold: f32,
         kind: SinkhornKind,
         bufs: &mut SinkBufs,
-    ) -> Assignment {
+        stop: &dyn Interrupt,
+    ) -> Result<Assignment, EngineError> {
         let dim = self.proj.n_out;
         let [b0, b1] = &mut bufs.md;
         let md0 = grow(b0, m * dim);
@@ -155,18 +159,19 @@ impl Matcher {
             let b = grow(&mut bufs.b, w);
             let partial = grow(&mut bufs.partial, nchunks * w);
             let err = grow(&mut bufs.err, nchunks);
-            match sinkhorn_scaling(kmat, m, n, iters, tol, a, b, partial, err) {
-                Some(t) => done = t,
-                None => log_domain = true,
+            match sinkhorn_scaling(kmat, m, n, iters, tol, a, b, partial, err, stop) {
+                Outcome::Converged(t) => done = t,
+                Outcome::OutOfRange => log_domain = true,
+                Outcome::Interrupted => return Err(EngineError::Interrupted),
             }
         }
         if log_domain {
             self.scores(md0, md1, m, n, kmat, rmax, false);
             let u = grow(&mut bufs.a, h);
             let v = grow(&mut bufs.b, w);
-            let partial = grow(&mut bufs.partial, 2 * nchunks * w);
-            sinkhorn_log(kmat, m, n, iters, u, v, partial);
-            done = iters;
+            let partial = grow(&mut bufs.partial, 2 * (nchunks + 1) * w);
+            let err = grow(&mut bufs.err, nchunks);
+            done = sinkhorn_log(kmat, m, n, iters, tol, u, v, partial, err, stop)?;
         }
         let partial = grow(&mut bufs.partial, nchunks * w);
         let pidx = &mut bufs.pidx;
@@ -205,11 +210,21 @@ impl Matcher {
         };
         out.iterations = done;
         out.log_domain = log_domain;
-        out
+        Ok(out)
     }
 }
 
-/// Scaling-form Sinkhorn. Returns the iterations run, or None when a scale left the f32 range.
+/// How the scaling-form loop ended.
+enum Outcome {
+    /// Ran this many iterations (stopped at the tolerance or at the budget).
+    Converged(usize),
+    /// A scale left the f32 range.
+    OutOfRange,
+    /// The caller's interrupt fired.
+    Interrupted,
+}
+
+/// Scaling-form Sinkhorn.
 #[allow(clippy::too_many_arguments)]
 fn sinkhorn_scaling(
     k: &[f32],
@@ -221,7 +236,8 @@ fn sinkhorn_scaling(
     b: &mut [f32],
     partial: &mut [f32],
     err: &mut [f32],
-) -> Option<usize> {
+    stop: &dyn Interrupt,
+) -> Outcome {
     let (h, w) = (m + 1, n + 1);
     let mn = (m + n) as f32;
     let mu = |i: usize| if i < m { 1.0 / mn } else { n as f32 / mn };
@@ -229,6 +245,9 @@ fn sinkhorn_scaling(
     b.fill(1.0);
     a.fill(0.0);
     for t in 0..iters {
+        if stop.interrupted() {
+            return Outcome::Interrupted;
+        }
         let bref: &[f32] = b;
         partial
             .par_chunks_mut(w)
@@ -272,26 +291,35 @@ fn sinkhorn_scaling(
         });
         let ok = a.iter().chain(b.iter()).all(|v| v.is_finite() && *v > 0.0);
         if !ok {
-            return None;
+            return Outcome::OutOfRange;
         }
         let worst = err.iter().copied().fold(0.0f32, f32::max);
         if tol > 0.0 && worst < tol {
-            return Some(t + 1);
+            return Outcome::Converged(t + 1);
         }
     }
-    Some(iters)
+    Outcome::Converged(iters)
 }
 
-/// Log-domain Sinkhorn on Z (the reference algorithm; used as the fallback): u, v potentials.
+/// Log-domain Sinkhorn on Z (the reference algorithm; used when the scaling form leaves the f32
+/// range): u, v potentials. Row pass: u_i = log mu_i - LSE_j(Z_ij + v_j), read-only SIMD
+/// max and exp-sum per row. Column pass: per chunk of `SROWS` rows a running column max, then
+/// the column exp-sums at that max; the chunks' partial (max, sum) pairs are combined in chunk
+/// order at the common max. The stopping rule is the scaling form's: the relative error of the
+/// row marginals before a row update, |exp(u_old - u_new) - 1|, below `tol`.
+#[allow(clippy::too_many_arguments)]
 fn sinkhorn_log(
     z: &[f32],
     m: usize,
     n: usize,
     iters: usize,
+    tol: f32,
     u: &mut [f32],
     v: &mut [f32],
     partial: &mut [f32],
-) {
+    err: &mut [f32],
+    stop: &dyn Interrupt,
+) -> Result<usize, EngineError> {
     let (h, w) = (m + 1, n + 1);
     let norm = -((m + n) as f64).ln();
     let log_mu = |i: usize| if i < m { norm } else { (n as f64).ln() + norm } as f32;
@@ -299,52 +327,74 @@ fn sinkhorn_log(
     u.fill(0.0);
     v.fill(0.0);
     let nch = h.div_ceil(SROWS);
-    let (pmax, psum) = partial.split_at_mut(nch * w);
-    for _ in 0..iters {
+    let (pmax, rest) = partial.split_at_mut(nch * w);
+    let (psum, rest) = rest.split_at_mut(nch * w);
+    let (cmax, csum) = rest.split_at_mut(w);
+    let csum = &mut csum[..w];
+    for t in 0..iters {
+        if stop.interrupted() {
+            return Err(EngineError::Interrupted);
+        }
         let vref: &[f32] = v;
-        u.par_chunks_mut(SROWS).enumerate().for_each(|(c, uc)| {
-            let mut tmp = vec![0.0f32; w];
-            for (r, ui) in uc.iter_mut().enumerate() {
-                let i = c * SROWS + r;
-                for (t, (zv, vv)) in tmp.iter_mut().zip(z[i * w..(i + 1) * w].iter().zip(vref)) {
-                    *t = zv + vv;
+        u.par_chunks_mut(SROWS)
+            .zip(err.par_iter_mut())
+            .enumerate()
+            .for_each(|(c, (uc, ec))| {
+                let mut worst = 0.0f32;
+                for (r, ui) in uc.iter_mut().enumerate() {
+                    let i = c * SROWS + r;
+                    let row = &z[i * w..(i + 1) * w];
+                    let mx = simd::max_of_sum(row, vref);
+                    let s = simd::exp_sum_of_sum(row, vref, mx);
+                    let new = log_mu(i) - (mx + s.ln());
+                    if t > 0 {
+                        worst = worst.max(((*ui - new).exp() - 1.0).abs());
+                    }
+                    *ui = new;
                 }
-                let mx = simd::max(&tmp);
-                let s = simd::exp_shift_sum(&mut tmp, mx);
-                *ui = log_mu(i) - (mx + s.ln());
-            }
-        });
+                *ec = if t > 0 { worst } else { f32::INFINITY };
+            });
         let uref: &[f32] = u;
         pmax.par_chunks_mut(w)
             .zip(psum.par_chunks_mut(w))
             .enumerate()
             .for_each(|(c, (pm, ps))| {
+                let rows = c * SROWS..((c + 1) * SROWS).min(h);
                 pm.fill(f32::NEG_INFINITY);
+                for i in rows.clone() {
+                    simd::max_acc(pm, &z[i * w..(i + 1) * w], uref[i]);
+                }
                 ps.fill(0.0);
-                for i in c * SROWS..((c + 1) * SROWS).min(h) {
-                    for j in 0..w {
-                        let x = z[i * w + j] + uref[i];
-                        if x > pm[j] {
-                            ps[j] = ps[j] * simd::exp_scalar(pm[j] - x) + 1.0;
-                            pm[j] = x;
-                        } else {
-                            ps[j] += simd::exp_scalar(x - pm[j]);
-                        }
-                    }
+                for i in rows {
+                    simd::exp_acc(ps, &z[i * w..(i + 1) * w], uref[i], pm);
                 }
             });
-        for (j, vj) in v.iter_mut().enumerate() {
-            let mut mx = f32::NEG_INFINITY;
-            for c in 0..nch {
-                mx = mx.max(pmax[c * w + j]);
-            }
-            let mut s = 0.0f32;
-            for c in 0..nch {
-                s += psum[c * w + j] * simd::exp_scalar(pmax[c * w + j] - mx);
-            }
-            *vj = log_nu(j) - (mx + s.ln());
+        let (pm, ps): (&[f32], &[f32]) = (pmax, psum);
+        v.par_chunks_mut(SCOLS)
+            .zip(cmax.par_chunks_mut(SCOLS))
+            .zip(csum.par_chunks_mut(SCOLS))
+            .enumerate()
+            .for_each(|(c, ((vc, mx), s))| {
+                let cols = c * SCOLS..c * SCOLS + vc.len();
+                mx.copy_from_slice(&pm[cols.clone()]);
+                for ch in 1..nch {
+                    simd::max_acc(mx, &pm[ch * w + cols.start..ch * w + cols.end], 0.0);
+                }
+                s.fill(0.0);
+                for ch in 0..nch {
+                    let r = ch * w + cols.start..ch * w + cols.end;
+                    simd::scaled_exp_acc(s, &ps[r.clone()], &pm[r], mx);
+                }
+                for (jj, vj) in vc.iter_mut().enumerate() {
+                    *vj = log_nu(cols.start + jj) - (mx[jj] + s[jj].ln());
+                }
+            });
+        let worst = err.iter().copied().fold(0.0f32, f32::max);
+        if tol > 0.0 && worst < tol {
+            return Ok(t + 1);
         }
     }
+    Ok(iters)
 }
 
 /// Mutual nearest neighbours over the real rows/columns of the plan.
@@ -439,4 +489,239 @@ fn extract(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::interrupt::Never;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Features whose scores Z = f0 . f1 span about +-`spread` (signed, like non-RootSIFT
+    /// descriptors), from a fixed LCG.
+    fn features(rows: usize, dim: usize, spread: f32, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+        (0..rows * dim)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let u = ((s >> 40) as f32) / ((1u64 << 24) as f32) - 0.5;
+                u * (spread / dim as f32).sqrt() * 3.4
+            })
+            .collect()
+    }
+
+    /// Sharp signed scores (Z spread over about +-300 and more): beyond the scaling form's f32
+    /// range for these sizes and seeds, as scores of signed descriptors under a sharp final
+    /// projection are.
+    fn sharp(m: usize, n: usize, dim: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+        (
+            features(m, dim, 1000.0, seed),
+            features(n, dim, 1000.0, seed + 1),
+        )
+    }
+
+    fn matcher(dim: usize, bin: f32) -> Matcher {
+        let mut w = vec![0.0f32; dim * dim];
+        for i in 0..dim {
+            w[i * dim + i] = 1.0;
+        }
+        Matcher {
+            proj: Linear::new(w, vec![0.0; dim], dim, dim),
+            bin_score: bin,
+        }
+    }
+
+    /// f64 log-domain Sinkhorn (docs/model.md), `iters` full iterations: log P.
+    fn reference(
+        f0: &[f32],
+        f1: &[f32],
+        m: usize,
+        n: usize,
+        dim: usize,
+        bin: f64,
+        iters: usize,
+    ) -> Vec<f64> {
+        let (h, w) = (m + 1, n + 1);
+        let mut z = vec![bin; h * w];
+        for i in 0..m {
+            for j in 0..n {
+                z[i * w + j] = (0..dim)
+                    .map(|c| f0[i * dim + c] as f64 * f1[j * dim + c] as f64)
+                    .sum();
+            }
+        }
+        let norm = -((m + n) as f64).ln();
+        let lmu = |i: usize| if i < m { norm } else { (n as f64).ln() + norm };
+        let lnu = |j: usize| if j < n { norm } else { (m as f64).ln() + norm };
+        let lse = |xs: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = xs.collect();
+            let mx = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            mx + v.iter().map(|x| (x - mx).exp()).sum::<f64>().ln()
+        };
+        let (mut u, mut v) = (vec![0.0f64; h], vec![0.0f64; w]);
+        for _ in 0..iters {
+            for i in 0..h {
+                u[i] = lmu(i) - lse(&mut (0..w).map(|j| z[i * w + j] + v[j]));
+            }
+            for j in 0..w {
+                v[j] = lnu(j) - lse(&mut (0..h).map(|i| z[i * w + j] + u[i]));
+            }
+        }
+        (0..h * w)
+            .map(|k| z[k] + u[k / w] + v[k % w] - norm)
+            .collect()
+    }
+
+    /// Mutual argmax of the reference plan over the real rows and columns (first index on
+    /// ties), with P; `None` where the row's or its column's best two entries are within 1e-3
+    /// in log P (a near-tie that f32 may break either way).
+    fn reference_matches(lp: &[f64], m: usize, n: usize) -> Vec<Option<(i32, f64)>> {
+        let w = n + 1;
+        let top2 = |it: &mut dyn Iterator<Item = (usize, f64)>| {
+            let (mut best, mut bi, mut second) = (f64::NEG_INFINITY, 0, f64::NEG_INFINITY);
+            for (k, x) in it {
+                if x > best {
+                    (second, best, bi) = (best, x, k);
+                } else if x > second {
+                    second = x;
+                }
+            }
+            (bi, best - second < 1e-3)
+        };
+        (0..m)
+            .map(|i| {
+                let (j, row_tie) = top2(&mut (0..n).map(|j| (j, lp[i * w + j])));
+                let (ci, col_tie) = top2(&mut (0..m).map(|r| (r, lp[r * w + j])));
+                if row_tie || col_tie {
+                    None
+                } else if ci == i {
+                    Some((j as i32, lp[i * w + j].exp()))
+                } else {
+                    Some((-1, 0.0))
+                }
+            })
+            .collect()
+    }
+
+    fn run(
+        mt: &Matcher,
+        f0: &[f32],
+        f1: &[f32],
+        m: usize,
+        n: usize,
+        iters: usize,
+        tol: f32,
+        kind: SinkhornKind,
+    ) -> Assignment {
+        let mut bufs = SinkBufs::default();
+        mt.forward(f0, m, f1, n, iters, tol, 0.0, kind, &mut bufs, &Never)
+            .unwrap()
+    }
+
+    fn assert_matches_reference(asg: &Assignment, want: &[Option<(i32, f64)>], tag: &str) {
+        let clear = want.iter().filter(|w| w.is_some()).count();
+        assert!(
+            clear * 10 >= want.len() * 8,
+            "{tag}: {clear} of {} rows without near-ties",
+            want.len()
+        );
+        for (i, w) in want.iter().enumerate() {
+            let Some((j, p)) = w else { continue };
+            assert_eq!(asg.matches0[i], *j, "{tag}: row {i}");
+            assert!(
+                (asg.scores0[i] as f64 - p).abs() < 2e-4 * p.max(1.0),
+                "{tag}: row {i}: {} vs {p}",
+                asg.scores0[i]
+            );
+        }
+    }
+
+    #[test]
+    fn sharp_signed_scores_take_the_log_domain_and_match_the_reference() {
+        let (m, n, dim) = (70, 90, 16);
+        let (f0, f1) = sharp(m, n, dim, 1);
+        let mt = matcher(dim, 1.0);
+        let asg = run(&mt, &f0, &f1, m, n, 100, 0.0, SinkhornKind::Scaling);
+        assert!(
+            asg.log_domain,
+            "these scores leave the scaling form's f32 range"
+        );
+        assert_eq!(asg.iterations, 100);
+        let want = reference_matches(&reference(&f0, &f1, m, n, dim, 1.0, 100), m, n);
+        assert!(
+            want.iter()
+                .filter(|w| w.is_some_and(|(j, _)| j >= 0))
+                .count()
+                > 10
+        );
+        assert_matches_reference(&asg, &want, "sharp");
+    }
+
+    #[test]
+    fn both_forms_agree_where_the_scaling_form_works() {
+        let (m, n, dim) = (130, 75, 32);
+        let (f0, f1) = (features(m, dim, 8.0, 3), features(n, dim, 8.0, 4));
+        let mt = matcher(dim, 0.5);
+        let want = reference_matches(&reference(&f0, &f1, m, n, dim, 0.5, 30), m, n);
+        for kind in [SinkhornKind::Scaling, SinkhornKind::LogDomain] {
+            let asg = run(&mt, &f0, &f1, m, n, 30, 0.0, kind);
+            assert_eq!(asg.log_domain, kind == SinkhornKind::LogDomain);
+            assert_matches_reference(&asg, &want, &format!("{kind:?}"));
+        }
+        // The same stopping rule: both stop at the same iteration, well inside the budget.
+        let a = run(&mt, &f0, &f1, m, n, 1000, 1e-3, SinkhornKind::Scaling);
+        let b = run(&mt, &f0, &f1, m, n, 1000, 1e-3, SinkhornKind::LogDomain);
+        assert!(a.iterations < 1000, "{}", a.iterations);
+        assert!(
+            a.iterations.abs_diff(b.iterations) <= 1,
+            "{} vs {}",
+            a.iterations,
+            b.iterations
+        );
+        assert_eq!(a.matches0, b.matches0);
+    }
+
+    #[test]
+    fn the_log_domain_stops_early_at_the_tolerance() {
+        let (m, n, dim) = (60, 80, 16);
+        let (f0, f1) = (features(m, dim, 30.0, 5), features(n, dim, 30.0, 6));
+        let mt = matcher(dim, 1.0);
+        let asg = run(&mt, &f0, &f1, m, n, 10_000, 1e-3, SinkhornKind::LogDomain);
+        assert!(asg.iterations < 10_000, "{}", asg.iterations);
+        let full = run(&mt, &f0, &f1, m, n, 10_000, 0.0, SinkhornKind::LogDomain);
+        assert_eq!(full.iterations, 10_000);
+        assert_eq!(asg.matches0, full.matches0);
+    }
+
+    #[test]
+    fn an_interrupt_stops_either_loop() {
+        let (m, n, dim) = (40, 50, 16);
+        for log_domain in [false, true] {
+            let (f0, f1) = if log_domain {
+                sharp(m, n, dim, 7)
+            } else {
+                (features(m, dim, 8.0, 7), features(n, dim, 8.0, 8))
+            };
+            let polls = AtomicUsize::new(0);
+            let stop = || polls.fetch_add(1, Ordering::Relaxed) >= 5;
+            let mut bufs = SinkBufs::default();
+            let r = matcher(dim, 1.0).forward(
+                &f0,
+                m,
+                &f1,
+                n,
+                10_000,
+                0.0,
+                0.0,
+                SinkhornKind::Scaling,
+                &mut bufs,
+                &stop,
+            );
+            assert_eq!(r, Err(EngineError::Interrupted), "log domain {log_domain}");
+            let p = polls.load(Ordering::Relaxed);
+            assert!(p <= 7 + log_domain as usize * 2, "{p} polls");
+        }
+    }
 }

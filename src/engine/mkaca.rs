@@ -3,6 +3,7 @@
 
 use super::attention::{grow, AttnBufs, Propagation};
 use super::error::WeightsError;
+use super::interrupt::Interrupt;
 use super::weights::Tensors;
 
 #[derive(Clone, Debug)]
@@ -54,6 +55,7 @@ impl MkacaLayer {
         dim: usize,
         bufs: &mut MkacaBufs,
         attn: &mut AttnBufs,
+        stop: &dyn Interrupt,
     ) {
         let [f0, f1] = f;
         for side in 0..2 {
@@ -68,9 +70,9 @@ impl MkacaLayer {
             let fm = grow(&mut bufs.fm[side], k * dim);
             // Guided global context infusion: FM1 = G(FM, F, gamma).
             self.infuse
-                .forward(tmp, k, Some((fi, n[side], Some(gi))), fm, attn);
+                .forward(tmp, k, Some((fi, n[side], Some(gi))), fm, attn, stop);
             // Global context refinement: FM2 = G(FM1, FM1).
-            self.refine.forward(fm, k, None, tmp, attn);
+            self.refine.forward(fm, k, None, tmp, attn, stop);
             fm.copy_from_slice(tmp);
             let gm = grow(&mut bufs.gm[side], k);
             for (o, &i) in gm.iter_mut().zip(mi) {
@@ -85,6 +87,7 @@ impl MkacaLayer {
             Some((&bufs.fm[0][..k0 * dim], k0, Some(&bufs.gm[0][..k0]))),
             h0,
             attn,
+            stop,
         );
         let h1 = grow(&mut bufs.h[1], n[1] * dim);
         self.intra.forward(
@@ -93,6 +96,7 @@ impl MkacaLayer {
             Some((&bufs.fm[1][..k1 * dim], k1, Some(&bufs.gm[1][..k1]))),
             h1,
             attn,
+            stop,
         );
         self.inter.forward(
             &bufs.h[0][..n[0] * dim],
@@ -100,6 +104,7 @@ impl MkacaLayer {
             Some((&bufs.fm[1][..k1 * dim], k1, Some(&bufs.gm[1][..k1]))),
             f0,
             attn,
+            stop,
         );
         self.inter.forward(
             &bufs.h[1][..n[1] * dim],
@@ -107,6 +112,7 @@ impl MkacaLayer {
             Some((&bufs.fm[0][..k0 * dim], k0, Some(&bufs.gm[0][..k0]))),
             f1,
             attn,
+            stop,
         );
     }
 

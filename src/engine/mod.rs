@@ -17,6 +17,7 @@ pub mod config;
 pub mod encoder;
 pub mod error;
 pub mod ica;
+pub mod interrupt;
 pub mod linalg;
 pub mod matching;
 pub mod mkaca;
@@ -26,6 +27,7 @@ pub mod weights;
 
 pub use config::{num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO};
 pub use error::{EngineError, WeightsError};
+pub use interrupt::{Interrupt, Never};
 pub use matching::SinkhornKind;
 pub use weights::ModelInfo;
 
@@ -37,6 +39,9 @@ use matching::{Matcher, SinkBufs};
 use mkaca::{MkacaBufs, MkacaLayer};
 use std::path::Path;
 use std::time::{Duration, Instant};
+
+/// Largest Sinkhorn iteration budget the engine accepts (a server may cap it lower).
+pub const MAX_SINKHORN_ITERATIONS: usize = 10_000;
 
 /// One image's input. Slices are row-major: `keypoints` n x 2 (x, y pixels), `descriptors` n x D.
 #[derive(Clone, Copy, Debug)]
@@ -263,10 +268,10 @@ impl Model {
                 "must lie in [0, 1]",
             ));
         }
-        if o.sinkhorn_iters == 0 || o.sinkhorn_iters > 10_000 {
+        if o.sinkhorn_iters == 0 || o.sinkhorn_iters > MAX_SINKHORN_ITERATIONS {
             return Err(EngineError::invalid(
                 "options.sinkhorn_iterations",
-                "must lie in 1..=10000",
+                format!("must lie in 1..={MAX_SINKHORN_ITERATIONS}"),
             ));
         }
         if !(o.sinkhorn_tol.is_finite() && o.sinkhorn_tol >= 0.0) {
@@ -322,13 +327,27 @@ impl Model {
         b: &ImageInput,
         opts: &MatchOptions,
     ) -> Result<MatchOutput, EngineError> {
+        self.forward_interruptible(ws, a, b, opts, &Never)
+    }
+
+    /// [`Model::forward`] that gives up with [`EngineError::Interrupted`] soon after `stop`
+    /// fires (see [`interrupt`]).
+    pub fn forward_interruptible(
+        &self,
+        ws: &mut Workspace,
+        a: &ImageInput,
+        b: &ImageInput,
+        opts: &MatchOptions,
+        stop: &dyn Interrupt,
+    ) -> Result<MatchOutput, EngineError> {
         self.validate_image("image0", a)?;
         self.validate_image("image1", b)?;
         self.validate_options(opts)?;
-        Ok(self.forward_unchecked(ws, a, b, opts, SinkhornKind::Scaling))
+        self.forward_unchecked(ws, a, b, opts, SinkhornKind::Scaling, stop)
     }
 
-    /// Forward with a chosen Sinkhorn implementation (inputs already validated).
+    /// Forward with a chosen Sinkhorn implementation (inputs already validated). The only error
+    /// is [`EngineError::Interrupted`].
     pub fn forward_unchecked(
         &self,
         ws: &mut Workspace,
@@ -336,7 +355,15 @@ impl Model {
         b: &ImageInput,
         opts: &MatchOptions,
         sinkhorn: SinkhornKind,
-    ) -> MatchOutput {
+        stop: &dyn Interrupt,
+    ) -> Result<MatchOutput, EngineError> {
+        let check = || {
+            if stop.interrupted() {
+                Err(EngineError::Interrupted)
+            } else {
+                Ok(())
+            }
+        };
         let (m, n) = (a.len(), b.len());
         let dim = self.cfg.descriptor_dim;
         let mut out = MatchOutput::default();
@@ -347,7 +374,7 @@ impl Model {
             out.scores1 = vec![0.0; n];
             out.matchability0 = vec![0.0; m];
             out.matchability1 = vec![0.0; n];
-            return out;
+            return Ok(out);
         }
         let mut inter = opts.keep_intermediates.then(Intermediates::default);
         let ns = [m, n];
@@ -375,7 +402,8 @@ impl Model {
         // ICA layers.
         let t1 = Instant::now();
         for layer in &self.ica {
-            layer.forward(f0, f1, m, n, tb0, tb1, &mut ws.attn);
+            check()?;
+            layer.forward(f0, f1, m, n, tb0, tb1, &mut ws.attn, stop);
             if let Some(it) = inter.as_mut() {
                 it.layers.push([f0.to_vec(), f1.to_vec()]);
             }
@@ -392,6 +420,7 @@ impl Model {
             let [g0, g1] = &mut ws.gamma;
             let (g0, g1) = (grow(g0, m), grow(g1, n));
             for (l, (pred, mk)) in self.bcas.iter().zip(&self.mkaca).enumerate() {
+                check()?;
                 let tb = Instant::now();
                 let [fg0, fg1] = &mut ws.fg;
                 let (fg0, fg1) = (grow(fg0, dim), grow(fg1, dim));
@@ -431,6 +460,7 @@ impl Model {
                     dim,
                     &mut ws.mk,
                     &mut ws.attn,
+                    stop,
                 );
                 if let Some(it) = inter.as_mut() {
                     it.layers.push([f0.to_vec(), f1.to_vec()]);
@@ -440,6 +470,7 @@ impl Model {
         }
 
         // Optimal matching.
+        check()?;
         let t3 = Instant::now();
         let asg = self.matcher.forward(
             f0,
@@ -451,7 +482,8 @@ impl Model {
             opts.threshold,
             sinkhorn,
             &mut ws.sink,
-        );
+            stop,
+        )?;
         out.times.matching = t3.elapsed();
         if self.bcas.is_empty() {
             out.matchability0 = asg.assigned0;
@@ -467,6 +499,6 @@ impl Model {
         out.sinkhorn_iterations = asg.iterations;
         out.sinkhorn_log_domain = asg.log_domain;
         out.intermediates = inter;
-        out
+        Ok(out)
     }
 }

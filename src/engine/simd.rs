@@ -170,6 +170,85 @@ pub fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
     }
 }
 
+/// `max_j (a[j] + b[j])` (-inf for empty slices).
+pub fn max_of_sum(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::max_of_sum_avx512(a, b) },
+        _ => a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| x + y)
+            .fold(f32::NEG_INFINITY, f32::max),
+    }
+}
+
+/// `sum_j exp(a[j] + b[j] - shift)`, reading only (a log-sum-exp's sum, fixed lane order).
+pub fn exp_sum_of_sum(a: &[f32], b: &[f32], shift: f32) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::exp_sum_of_sum_avx512(a, b, shift) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::exp_sum_of_sum_avx2(a, b, shift) },
+        _ => {
+            let mut s = 0.0;
+            for (x, y) in a.iter().zip(b) {
+                s += exp_scalar(x + y - shift);
+            }
+            s
+        }
+    }
+}
+
+/// `acc[j] = max(acc[j], x[j] + c)`.
+pub fn max_acc(acc: &mut [f32], x: &[f32], c: f32) {
+    debug_assert_eq!(acc.len(), x.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::max_acc_avx512(acc, x, c) },
+        _ => {
+            for (a, v) in acc.iter_mut().zip(x) {
+                *a = a.max(v + c);
+            }
+        }
+    }
+}
+
+/// `acc[j] += exp(x[j] + c - shift[j])`: a column log-sum-exp's sum, one row at a time.
+pub fn exp_acc(acc: &mut [f32], x: &[f32], c: f32, shift: &[f32]) {
+    debug_assert!(acc.len() == x.len() && x.len() == shift.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::exp_acc_avx512(acc, x, c, shift) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::exp_acc_avx2(acc, x, c, shift) },
+        _ => {
+            for ((a, v), s) in acc.iter_mut().zip(x).zip(shift) {
+                *a += exp_scalar(v + c - s);
+            }
+        }
+    }
+}
+
+/// `acc[j] += w[j] * exp(x[j] - shift[j])`: combines partial log-sum-exps (sums `w` at maxima
+/// `x`) at a common maximum `shift`.
+pub fn scaled_exp_acc(acc: &mut [f32], w: &[f32], x: &[f32], shift: &[f32]) {
+    debug_assert!(acc.len() == w.len() && w.len() == x.len() && x.len() == shift.len());
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::scaled_exp_acc_avx512(acc, w, x, shift) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::scaled_exp_acc_avx2(acc, w, x, shift) },
+        _ => {
+            for (((a, wv), v), s) in acc.iter_mut().zip(w).zip(x).zip(shift) {
+                *a += wv * exp_scalar(v - s);
+            }
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::*;
@@ -413,6 +492,207 @@ mod x86 {
         }
         s
     }
+    #[inline(always)]
+    fn tail_mask(left: usize) -> __mmask16 {
+        ((1u32 << left) - 1) as __mmask16
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn max_of_sum_avx512(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len();
+        let (pa, pb) = (a.as_ptr(), b.as_ptr());
+        let mut acc = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut i = 0;
+        while i + 16 <= n {
+            let v = _mm512_add_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)));
+            acc = _mm512_max_ps(acc, v);
+            i += 16;
+        }
+        if i < n {
+            let m = tail_mask(n - i);
+            let v = _mm512_add_ps(
+                _mm512_maskz_loadu_ps(m, pa.add(i)),
+                _mm512_maskz_loadu_ps(m, pb.add(i)),
+            );
+            acc = _mm512_mask_max_ps(acc, m, acc, v);
+        }
+        _mm512_reduce_max_ps(acc)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_sum_of_sum_avx512(a: &[f32], b: &[f32], shift: f32) -> f32 {
+        let n = a.len();
+        let (pa, pb) = (a.as_ptr(), b.as_ptr());
+        let sh = _mm512_set1_ps(shift);
+        let mut acc0 = _mm512_setzero_ps();
+        let mut acc1 = _mm512_setzero_ps();
+        let mut i = 0;
+        while i + 32 <= n {
+            let x0 = _mm512_add_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)));
+            let x1 = _mm512_add_ps(
+                _mm512_loadu_ps(pa.add(i + 16)),
+                _mm512_loadu_ps(pb.add(i + 16)),
+            );
+            acc0 = _mm512_add_ps(acc0, exp512(_mm512_sub_ps(x0, sh)));
+            acc1 = _mm512_add_ps(acc1, exp512(_mm512_sub_ps(x1, sh)));
+            i += 32;
+        }
+        while i + 16 <= n {
+            let x = _mm512_add_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)));
+            acc0 = _mm512_add_ps(acc0, exp512(_mm512_sub_ps(x, sh)));
+            i += 16;
+        }
+        if i < n {
+            let m = tail_mask(n - i);
+            let x = _mm512_add_ps(
+                _mm512_maskz_loadu_ps(m, pa.add(i)),
+                _mm512_maskz_loadu_ps(m, pb.add(i)),
+            );
+            acc1 = _mm512_add_ps(acc1, _mm512_maskz_mov_ps(m, exp512(_mm512_sub_ps(x, sh))));
+        }
+        _mm512_reduce_add_ps(_mm512_add_ps(acc0, acc1))
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn max_acc_avx512(acc: &mut [f32], x: &[f32], c: f32) {
+        let n = acc.len();
+        let (pa, px) = (acc.as_mut_ptr(), x.as_ptr());
+        let cv = _mm512_set1_ps(c);
+        let mut i = 0;
+        while i + 16 <= n {
+            let v = _mm512_add_ps(_mm512_loadu_ps(px.add(i)), cv);
+            _mm512_storeu_ps(pa.add(i), _mm512_max_ps(_mm512_loadu_ps(pa.add(i)), v));
+            i += 16;
+        }
+        if i < n {
+            let m = tail_mask(n - i);
+            let v = _mm512_add_ps(_mm512_maskz_loadu_ps(m, px.add(i)), cv);
+            let a = _mm512_maskz_loadu_ps(m, pa.add(i));
+            _mm512_mask_storeu_ps(pa.add(i), m, _mm512_max_ps(a, v));
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_acc_avx512(acc: &mut [f32], x: &[f32], c: f32, shift: &[f32]) {
+        let n = acc.len();
+        let (pa, px, ps) = (acc.as_mut_ptr(), x.as_ptr(), shift.as_ptr());
+        let cv = _mm512_set1_ps(c);
+        let mut i = 0;
+        while i + 16 <= n {
+            let e = _mm512_sub_ps(
+                _mm512_add_ps(_mm512_loadu_ps(px.add(i)), cv),
+                _mm512_loadu_ps(ps.add(i)),
+            );
+            _mm512_storeu_ps(
+                pa.add(i),
+                _mm512_add_ps(_mm512_loadu_ps(pa.add(i)), exp512(e)),
+            );
+            i += 16;
+        }
+        if i < n {
+            let m = tail_mask(n - i);
+            let e = _mm512_sub_ps(
+                _mm512_add_ps(_mm512_maskz_loadu_ps(m, px.add(i)), cv),
+                _mm512_maskz_loadu_ps(m, ps.add(i)),
+            );
+            let a = _mm512_maskz_loadu_ps(m, pa.add(i));
+            _mm512_mask_storeu_ps(pa.add(i), m, _mm512_add_ps(a, exp512(e)));
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn scaled_exp_acc_avx512(acc: &mut [f32], w: &[f32], x: &[f32], shift: &[f32]) {
+        let n = acc.len();
+        let (pa, pw, px, ps) = (acc.as_mut_ptr(), w.as_ptr(), x.as_ptr(), shift.as_ptr());
+        let mut i = 0;
+        while i + 16 <= n {
+            let e = exp512(_mm512_sub_ps(
+                _mm512_loadu_ps(px.add(i)),
+                _mm512_loadu_ps(ps.add(i)),
+            ));
+            let v = _mm512_fmadd_ps(_mm512_loadu_ps(pw.add(i)), e, _mm512_loadu_ps(pa.add(i)));
+            _mm512_storeu_ps(pa.add(i), v);
+            i += 16;
+        }
+        if i < n {
+            let m = tail_mask(n - i);
+            let e = exp512(_mm512_sub_ps(
+                _mm512_maskz_loadu_ps(m, px.add(i)),
+                _mm512_maskz_loadu_ps(m, ps.add(i)),
+            ));
+            let v = _mm512_fmadd_ps(
+                _mm512_maskz_loadu_ps(m, pw.add(i)),
+                e,
+                _mm512_maskz_loadu_ps(m, pa.add(i)),
+            );
+            _mm512_mask_storeu_ps(pa.add(i), m, v);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_sum_of_sum_avx2(a: &[f32], b: &[f32], shift: f32) -> f32 {
+        let n = a.len();
+        let (pa, pb) = (a.as_ptr(), b.as_ptr());
+        let sh = _mm256_set1_ps(shift);
+        let mut acc = _mm256_setzero_ps();
+        let mut i = 0;
+        while i + 8 <= n {
+            let x = _mm256_add_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)));
+            acc = _mm256_add_ps(acc, exp256(_mm256_sub_ps(x, sh)));
+            i += 8;
+        }
+        let mut lanes = [0.0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), acc);
+        let mut s: f32 = lanes.iter().sum();
+        while i < n {
+            s += exp_scalar(*pa.add(i) + *pb.add(i) - shift);
+            i += 1;
+        }
+        s
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_acc_avx2(acc: &mut [f32], x: &[f32], c: f32, shift: &[f32]) {
+        let n = acc.len();
+        let (pa, px, ps) = (acc.as_mut_ptr(), x.as_ptr(), shift.as_ptr());
+        let cv = _mm256_set1_ps(c);
+        let mut i = 0;
+        while i + 8 <= n {
+            let e = _mm256_sub_ps(
+                _mm256_add_ps(_mm256_loadu_ps(px.add(i)), cv),
+                _mm256_loadu_ps(ps.add(i)),
+            );
+            _mm256_storeu_ps(
+                pa.add(i),
+                _mm256_add_ps(_mm256_loadu_ps(pa.add(i)), exp256(e)),
+            );
+            i += 8;
+        }
+        while i < n {
+            *pa.add(i) += exp_scalar(*px.add(i) + c - *ps.add(i));
+            i += 1;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn scaled_exp_acc_avx2(acc: &mut [f32], w: &[f32], x: &[f32], shift: &[f32]) {
+        let n = acc.len();
+        let (pa, pw, px, ps) = (acc.as_mut_ptr(), w.as_ptr(), x.as_ptr(), shift.as_ptr());
+        let mut i = 0;
+        while i + 8 <= n {
+            let e = exp256(_mm256_sub_ps(
+                _mm256_loadu_ps(px.add(i)),
+                _mm256_loadu_ps(ps.add(i)),
+            ));
+            let v = _mm256_fmadd_ps(_mm256_loadu_ps(pw.add(i)), e, _mm256_loadu_ps(pa.add(i)));
+            _mm256_storeu_ps(pa.add(i), v);
+            i += 8;
+        }
+        while i < n {
+            *pa.add(i) += *pw.add(i) * exp_scalar(*px.add(i) - *ps.add(i));
+            i += 1;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -480,6 +760,54 @@ mod tests {
             }
             let m = a.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             assert_eq!(max(&a), m);
+        }
+    }
+    #[test]
+    fn log_sum_exp_kernels_match_scalar() {
+        for n in [0usize, 1, 7, 8, 15, 16, 17, 31, 32, 33, 100, 1025] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 37) % 101) as f32 * 0.7 - 40.0)
+                .collect();
+            let b: Vec<f32> = (0..n)
+                .map(|i| ((i * 13) % 29) as f32 * -1.3 + 5.0)
+                .collect();
+            let sh: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 2.0).collect();
+            let want_max = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| x + y)
+                .fold(f32::NEG_INFINITY, f32::max);
+            assert_eq!(max_of_sum(&a, &b), want_max);
+            let shift = if n > 0 { want_max } else { 0.0 };
+            let want: f64 = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| ((x + y - shift) as f64).exp())
+                .sum();
+            let got = exp_sum_of_sum(&a, &b, shift) as f64;
+            assert!(
+                (got - want).abs() <= 1e-5 * want.max(1e-30),
+                "{n}: {got} vs {want}"
+            );
+            let mut acc: Vec<f32> = (0..n).map(|i| i as f32 - 50.0).collect();
+            let mut want_acc = acc.clone();
+            max_acc(&mut acc, &a, 1.5);
+            for j in 0..n {
+                want_acc[j] = want_acc[j].max(a[j] + 1.5);
+            }
+            assert_eq!(acc, want_acc);
+            let mut e = vec![0.25f32; n];
+            exp_acc(&mut e, &a, 30.0, &sh);
+            for j in 0..n {
+                let w = 0.25 + ((a[j] + 30.0 - sh[j]) as f64).exp();
+                assert!(((e[j] as f64 - w) / w).abs() < 1e-6, "{n} {j}");
+            }
+            let mut s = vec![1.0f32; n];
+            scaled_exp_acc(&mut s, &b, &a, &sh);
+            for j in 0..n {
+                let w = 1.0 + b[j] as f64 * ((a[j] - sh[j]) as f64).exp();
+                assert!((s[j] as f64 - w).abs() < 1e-6 * (1.0 + w.abs()), "{n} {j}");
+            }
         }
     }
 }

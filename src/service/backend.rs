@@ -3,9 +3,12 @@
 //! wrapper that injects a fault, in the fault-isolation tests) can be put behind the same
 //! queue, workers and transport without touching them.
 
-use crate::engine::{EngineError, ImageInput, MatchOptions, MatchOutput, Model, Workspace};
+use crate::engine::{
+    EngineError, ImageInput, Interrupt, MatchOptions, MatchOutput, Model, Workspace,
+};
 
-/// One pair forward, called on a worker thread inside that worker's rayon pool.
+/// One pair forward, called on a worker thread inside that worker's rayon pool. It returns
+/// [`EngineError::Interrupted`] soon after `stop` fires.
 pub trait Backend: Send + Sync + 'static {
     fn forward(
         &self,
@@ -13,6 +16,7 @@ pub trait Backend: Send + Sync + 'static {
         a: &ImageInput,
         b: &ImageInput,
         opts: &MatchOptions,
+        stop: &dyn Interrupt,
     ) -> Result<MatchOutput, EngineError>;
 }
 
@@ -23,7 +27,8 @@ impl Backend for Model {
         a: &ImageInput,
         b: &ImageInput,
         opts: &MatchOptions,
+        stop: &dyn Interrupt,
     ) -> Result<MatchOutput, EngineError> {
-        Model::forward(self, ws, a, b, opts)
+        Model::forward_interruptible(self, ws, a, b, opts, stop)
     }
 }

@@ -9,14 +9,15 @@ use std::time::Duration;
 pub struct Limits {
     /// Most keypoints one image may carry.
     pub max_keypoints_per_image: usize,
-    /// Admission bound: most keypoints (both images of every request) admitted and not yet
-    /// answered (queued or being computed).
+    /// Admission bound: most cost (`decode::request_cost`: keypoints of both images plus the
+    /// Sinkhorn budget's share) admitted and not yet answered (queued or being computed).
     pub max_queued_keypoints: usize,
     /// Admission bound: most requests admitted and not yet answered (queued or being computed).
     pub max_queued_requests: usize,
     /// Most pairs in one batch.
     pub max_batch_pairs: usize,
-    /// Most keypoints in one batch (a single larger pair still forms a batch of its own).
+    /// Most cost in one batch, in the same units (a single larger pair still forms a batch of
+    /// its own).
     pub max_batch_cost: usize,
     /// How long the oldest queued request may wait for its batch to fill before the batch is
     /// dispatched anyway. Zero: dispatch whatever is queued as soon as a worker is free.
@@ -27,6 +28,9 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Longest request id, bytes.
     pub max_id_bytes: usize,
+    /// Largest Sinkhorn iteration budget a request may ask for (more: INVALID_ARGUMENT). The
+    /// budget is also part of a request's admission cost (`decode::request_cost`).
+    pub max_sinkhorn_iterations: usize,
 }
 
 impl Default for Limits {
@@ -47,6 +51,9 @@ impl Default for Limits {
             stream_window: 32,
             max_message_bytes: 32 << 20,
             max_id_bytes: 256,
+            // Ten times the default budget. Sinkhorn stops at its tolerance long before that on
+            // real pairs; a larger budget only lets one request hold a worker longer.
+            max_sinkhorn_iterations: 1000,
         }
     }
 }
@@ -186,10 +193,24 @@ pub fn check_limits(l: &Limits) -> Result<(), String> {
             return Err(format!("{name} must be at least 1"));
         }
     }
-    if l.max_queued_keypoints < 2 * l.max_keypoints_per_image {
+    let default_iters = crate::engine::MatchOptions::default().sinkhorn_iters;
+    let largest = super::decode::request_cost(
+        l.max_keypoints_per_image,
+        l.max_keypoints_per_image,
+        default_iters,
+    );
+    if l.max_queued_keypoints < largest {
         return Err(format!(
-            "max_queued_keypoints ({}) must admit at least one pair of the largest images (2 x {})",
+            "max_queued_keypoints ({}) must admit at least one pair of the largest images \
+             ({} keypoints each, {default_iters} Sinkhorn iterations: cost {largest})",
             l.max_queued_keypoints, l.max_keypoints_per_image
+        ));
+    }
+    if !(1..=crate::engine::MAX_SINKHORN_ITERATIONS).contains(&l.max_sinkhorn_iterations) {
+        return Err(format!(
+            "max_sinkhorn_iterations ({}) must lie in 1..={}",
+            l.max_sinkhorn_iterations,
+            crate::engine::MAX_SINKHORN_ITERATIONS
         ));
     }
     Ok(())

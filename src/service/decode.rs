@@ -1,5 +1,8 @@
 //! Request decoding and validation: proto messages to owned engine inputs, with
-//! INVALID_ARGUMENT naming the field on any problem. The engine's own checks
+//! INVALID_ARGUMENT naming the field on any problem, in two steps. [`plan_request`] reads what
+//! admission needs (keypoint counts, options, hence the cost) without touching the descriptor
+//! bytes; [`decode_planned`] then decodes and checks the rest, after admission, so a flood of
+//! large requests is refused before any is decoded. The engine's own checks
 //! (`Model::validate_image`, `Model::validate_options`) run here, on the request path, so a bad
 //! request never reaches the queue.
 
@@ -44,26 +47,88 @@ pub struct DecodedRequest {
     pub id: String,
     pub images: [OwnedImage; 2],
     pub options: MatchOptions,
+    cost: usize,
 }
 
 impl DecodedRequest {
-    /// Admission and batching cost: keypoints of both images.
+    /// Admission and batching cost ([`request_cost`]).
     pub fn cost(&self) -> usize {
+        self.cost
+    }
+
+    /// Keypoints of both images.
+    pub fn keypoints(&self) -> usize {
         self.images[0].len() + self.images[1].len()
     }
 }
 
-fn decode_image(
-    which: &str,
-    img: Option<proto::Image>,
-    dim: usize,
+/// Sinkhorn iterations that cost about as much as the rest of a forward. Both grow with the
+/// product of the keypoint counts, so the ratio holds at any size (`docs/benchmarks.md`).
+pub const SINKHORN_ITERATIONS_PER_FORWARD: usize = 1000;
+
+/// Cost of a pair in keypoint units, the unit of admission and batching: the keypoints of both
+/// images, plus the Sinkhorn iteration budget as a share of a forward
+/// ([`SINKHORN_ITERATIONS_PER_FORWARD`]). The default 100 iterations add a tenth; the budget is
+/// counted in full although Sinkhorn usually stops early, because a request may not.
+pub fn request_cost(n0: usize, n1: usize, sinkhorn_iters: usize) -> usize {
+    let n = n0 + n1;
+    n.saturating_add(n.saturating_mul(sinkhorn_iters) / SINKHORN_ITERATIONS_PER_FORWARD)
+}
+
+/// What admission needs to know about a request, read without decoding its descriptors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub options: MatchOptions,
+    pub cost: usize,
+}
+
+/// Check a request's id, keypoint counts and options against the model and the limits, and
+/// price it ([`request_cost`]). A request that could never be admitted (its cost exceeds the
+/// whole queue's) is INVALID_ARGUMENT, not a retryable RESOURCE_EXHAUSTED.
+pub fn plan_request(
+    model: &Model,
     limits: &Limits,
-) -> Result<OwnedImage, ServiceError> {
+    req: &proto::MatchRequest,
+) -> Result<Plan, ServiceError> {
+    if req.id.len() > limits.max_id_bytes {
+        return Err(ServiceError::invalid(
+            "id",
+            format!(
+                "{} bytes exceed the limit of {}",
+                req.id.len(),
+                limits.max_id_bytes
+            ),
+        ));
+    }
+    let n0 = keypoint_count("image0", req.image0.as_ref(), limits)?;
+    let n1 = keypoint_count("image1", req.image1.as_ref(), limits)?;
+    let options = decode_options(model.default_options(), req.options.as_ref(), limits)?;
+    model.validate_options(&options)?;
+    let cost = request_cost(n0, n1, options.sinkhorn_iters);
+    if cost > limits.max_queued_keypoints {
+        return Err(ServiceError::invalid(
+            "options.sinkhorn_iterations",
+            format!(
+                "{n0} + {n1} keypoints with {} Sinkhorn iterations cost {cost} keypoint units, \
+                 more than this server ever admits at once ({}); send fewer iterations or \
+                 keypoints",
+                options.sinkhorn_iters, limits.max_queued_keypoints
+            ),
+        ));
+    }
+    Ok(Plan { options, cost })
+}
+
+/// Keypoints of one image: present, (x, y) pairs, within the per-image limit.
+fn keypoint_count(
+    which: &str,
+    img: Option<&proto::Image>,
+    limits: &Limits,
+) -> Result<usize, ServiceError> {
     let img = img.ok_or_else(|| ServiceError::invalid(which, "missing"))?;
-    let f = |name: &str| format!("{which}.{name}");
     if img.keypoints.len() % 2 != 0 {
         return Err(ServiceError::invalid(
-            f("keypoints"),
+            format!("{which}.keypoints"),
             format!(
                 "{} values is not a list of (x, y) pairs",
                 img.keypoints.len()
@@ -73,13 +138,25 @@ fn decode_image(
     let n = img.keypoints.len() / 2;
     if n > limits.max_keypoints_per_image {
         return Err(ServiceError::invalid(
-            f("keypoints"),
+            format!("{which}.keypoints"),
             format!(
                 "{n} keypoints exceed the server limit of {} per image",
                 limits.max_keypoints_per_image
             ),
         ));
     }
+    Ok(n)
+}
+
+/// Decode one image whose keypoint count [`plan_request`] has checked.
+fn decode_image(
+    which: &str,
+    img: Option<proto::Image>,
+    dim: usize,
+) -> Result<OwnedImage, ServiceError> {
+    let img = img.ok_or_else(|| ServiceError::invalid(which, "missing"))?;
+    let f = |name: &str| format!("{which}.{name}");
+    let n = img.keypoints.len() / 2;
     use proto::image::Descriptors;
     let descriptors = match img.descriptors {
         None if n == 0 => Vec::new(),
@@ -135,19 +212,31 @@ fn decode_image(
 }
 
 /// Proto options over `defaults` (the model's: `Model::default_options`); unset fields keep them.
+/// The Sinkhorn iteration budget is capped by `limits.max_sinkhorn_iterations`.
 pub fn decode_options(
     defaults: MatchOptions,
-    o: Option<proto::MatchOptions>,
+    o: Option<&proto::MatchOptions>,
+    limits: &Limits,
 ) -> Result<MatchOptions, ServiceError> {
+    let default_iters = defaults.sinkhorn_iters;
     let mut opts = defaults;
     let Some(o) = o else { return Ok(opts) };
     if let Some(t) = o.threshold {
         opts.threshold = t;
     }
     if let Some(i) = o.sinkhorn_iterations {
-        opts.sinkhorn_iters = usize::try_from(i).map_err(|_| {
-            ServiceError::invalid("options.sinkhorn_iterations", "does not fit this machine")
-        })?;
+        let i = usize::try_from(i).unwrap_or(usize::MAX);
+        if i > limits.max_sinkhorn_iterations {
+            return Err(ServiceError::invalid(
+                "options.sinkhorn_iterations",
+                format!(
+                    "{i} exceeds this server's limit of {} (Sinkhorn stops early at its \
+                     tolerance; the default budget is {})",
+                    limits.max_sinkhorn_iterations, default_iters
+                ),
+            ));
+        }
+        opts.sinkhorn_iters = i;
     }
     if let Some(r) = o.sampling_ratio {
         opts.ratio = r;
@@ -165,34 +254,33 @@ pub fn decode_options(
     Ok(opts)
 }
 
-/// Decode and fully validate one request.
+/// Decode and validate a planned request (see [`plan_request`]).
+pub fn decode_planned(
+    model: &Model,
+    req: proto::MatchRequest,
+    plan: Plan,
+) -> Result<DecodedRequest, ServiceError> {
+    let dim = model.config().descriptor_dim;
+    let a = decode_image("image0", req.image0, dim)?;
+    let b = decode_image("image1", req.image1, dim)?;
+    model.validate_image("image0", &a.as_input())?;
+    model.validate_image("image1", &b.as_input())?;
+    Ok(DecodedRequest {
+        id: req.id,
+        images: [a, b],
+        options: plan.options,
+        cost: plan.cost,
+    })
+}
+
+/// [`plan_request`] then [`decode_planned`]: one request, fully checked.
 pub fn decode_request(
     model: &Model,
     limits: &Limits,
     req: proto::MatchRequest,
 ) -> Result<DecodedRequest, ServiceError> {
-    if req.id.len() > limits.max_id_bytes {
-        return Err(ServiceError::invalid(
-            "id",
-            format!(
-                "{} bytes exceed the limit of {}",
-                req.id.len(),
-                limits.max_id_bytes
-            ),
-        ));
-    }
-    let dim = model.config().descriptor_dim;
-    let a = decode_image("image0", req.image0, dim, limits)?;
-    let b = decode_image("image1", req.image1, dim, limits)?;
-    let options = decode_options(model.default_options(), req.options)?;
-    model.validate_image("image0", &a.as_input())?;
-    model.validate_image("image1", &b.as_input())?;
-    model.validate_options(&options)?;
-    Ok(DecodedRequest {
-        id: req.id,
-        images: [a, b],
-        options,
-    })
+    let plan = plan_request(model, limits, &req)?;
+    decode_planned(model, req, plan)
 }
 
 #[cfg(test)]
@@ -205,19 +293,42 @@ mod tests {
             threshold: 0.3,
             ..MatchOptions::default()
         };
-        let got = decode_options(calibrated.clone(), None).expect("no options");
-        assert_eq!(got, calibrated);
-        let got = decode_options(calibrated.clone(), Some(proto::MatchOptions::default()))
-            .expect("empty options");
+        let limits = Limits::default();
+        let got = decode_options(calibrated.clone(), None, &limits).expect("no options");
         assert_eq!(got, calibrated);
         let got = decode_options(
-            calibrated,
-            Some(proto::MatchOptions {
+            calibrated.clone(),
+            Some(&proto::MatchOptions::default()),
+            &limits,
+        )
+        .expect("empty options");
+        assert_eq!(got, calibrated);
+        let got = decode_options(
+            calibrated.clone(),
+            Some(&proto::MatchOptions {
                 threshold: Some(0.05),
                 ..Default::default()
             }),
+            &limits,
         )
         .expect("threshold set");
         assert_eq!(got.threshold, 0.05);
+        let over = proto::MatchOptions {
+            sinkhorn_iterations: Some(limits.max_sinkhorn_iterations as u32 + 1),
+            ..Default::default()
+        };
+        let err = decode_options(calibrated, Some(&over), &limits).expect_err("over the cap");
+        assert!(err.to_string().contains("limit"), "{err}");
+    }
+
+    #[test]
+    fn cost_counts_keypoints_and_the_iteration_budget() {
+        assert_eq!(request_cost(1024, 1024, 0), 2048);
+        assert_eq!(request_cost(1024, 1024, 100), 2048 + 204);
+        assert_eq!(
+            request_cost(1000, 1000, SINKHORN_ITERATIONS_PER_FORWARD),
+            4000
+        );
+        assert_eq!(request_cost(usize::MAX, 0, 10), usize::MAX);
     }
 }

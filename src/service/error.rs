@@ -110,6 +110,11 @@ impl From<EngineError> for ServiceError {
             EngineError::InvalidInput { field, reason } => {
                 ServiceError::InvalidArgument { field, reason }
             }
+            // Workers answer interrupted forwards by why they stopped (deadline, cancellation,
+            // shutdown); reaching this arm is a bug.
+            EngineError::Interrupted => {
+                ServiceError::Internal("the forward was interrupted".into())
+            }
         }
     }
 }

@@ -5,7 +5,7 @@
 use super::admission::Admission;
 use super::config::{Limits, Threads};
 use super::deadline::{effective_deadline, Arrival};
-use super::decode::decode_request;
+use super::decode::{decode_planned, plan_request};
 use super::error::{RejectReason, ServiceError};
 use super::metrics::Metrics;
 use super::proto::{self, matcher_server::Matcher};
@@ -134,9 +134,12 @@ impl Shared {
         if !self.admission.is_ready() {
             return Err(ServiceError::NotReady);
         }
-        let decoded = decode_request(&self.model, &self.limits, req)?;
+        // Admission before the descriptor bytes are decoded: refusing a request costs only
+        // reading its counts and options.
+        let plan = plan_request(&self.model, &self.limits, &req)?;
+        let permit = self.admission.try_admit(plan.cost)?;
+        let decoded = decode_planned(&self.model, req, plan)?;
         let id = decoded.id.clone();
-        let permit = self.admission.try_admit(decoded.cost())?;
         let (tx, rx) = oneshot::channel();
         let queued_at = Instant::now();
         let job = Job::new(decoded, permit, deadline, tx, tracing::Span::current());
@@ -189,6 +192,7 @@ impl Shared {
                 threads_per_worker: self.threads.threads_per_worker as u32,
                 stream_window: l.stream_window as u32,
                 max_queue_delay_us: l.max_queue_delay.as_micros() as u64,
+                max_sinkhorn_iterations: l.max_sinkhorn_iterations as u32,
             }),
             metadata: info.metadata.clone().into_iter().collect(),
             default_threshold: self.model.default_options().threshold,

@@ -14,6 +14,7 @@ use super::error::ServiceError;
 use super::metrics::Metrics;
 use crate::engine::MatchOutput;
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
@@ -116,6 +117,8 @@ pub struct Queue {
     cv: Condvar,
     policy: BatchPolicy,
     metrics: Arc<Metrics>,
+    /// Set at the end of a drain: running forwards stop (see [`Queue::abort`]).
+    aborted: AtomicBool,
 }
 
 impl Queue {
@@ -125,6 +128,7 @@ impl Queue {
             cv: Condvar::new(),
             policy,
             metrics,
+            aborted: AtomicBool::new(false),
         })
     }
 
@@ -141,7 +145,7 @@ impl Queue {
             return Err(ServiceError::Draining);
         }
         st.cost += job.req.cost();
-        self.metrics.on_admitted(job.req.cost());
+        self.metrics.on_admitted(job.req.keypoints());
         st.jobs.push_back(job);
         drop(st);
         self.cv.notify_all();
@@ -167,6 +171,29 @@ impl Queue {
         st.closed = true;
         drop(st);
         self.cv.notify_all();
+    }
+
+    /// End of a drain: answer every queued job UNAVAILABLE, close the queue, and make every
+    /// running forward stop at its next interrupt check (its job is answered UNAVAILABLE too),
+    /// so the workers exit within one attention block or Sinkhorn iteration.
+    pub fn abort(&self) {
+        self.aborted.store(true, Ordering::Release);
+        let mut st = self.lock();
+        let jobs = std::mem::take(&mut st.jobs);
+        st.cost = 0;
+        st.flush = true;
+        st.closed = true;
+        drop(st);
+        self.metrics.on_dequeued(jobs.len());
+        for job in jobs {
+            job.finish(Err(ServiceError::Draining));
+        }
+        self.cv.notify_all();
+    }
+
+    /// Whether [`Queue::abort`] has been called.
+    pub fn aborted(&self) -> bool {
+        self.aborted.load(Ordering::Acquire)
     }
 
     /// Requests waiting in the queue.

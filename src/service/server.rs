@@ -46,6 +46,12 @@ pub enum StartError {
     WarmUp(String),
 }
 
+/// How long a shutdown waits for the workers after interrupting them at the drain timeout.
+const WORKER_EXIT_GRACE: Duration = Duration::from_secs(2);
+
+/// The least time a shutdown gives tonic to send the last answers and close the connections.
+const CONNECTION_CLOSE_GRACE: Duration = Duration::from_millis(500);
+
 /// How a shutdown went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ShutdownReport {
@@ -401,17 +407,25 @@ impl RunningServer {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         let abandoned = pending();
-        // Workers exit once the queue is empty; join them off the runtime.
-        self.shared.queue.close();
         let mut clean = abandoned == 0;
+        if clean {
+            // Workers exit once the queue is empty.
+            self.shared.queue.close();
+        } else {
+            // The drain timeout ran out: answer what is left UNAVAILABLE and interrupt the
+            // running forwards, so the workers exit within one attention block or Sinkhorn
+            // iteration.
+            tracing::warn!(
+                abandoned,
+                "drain timeout: interrupting the requests still in flight"
+            );
+            self.shared.queue.abort();
+        }
         if let Some(w) = self.workers.take() {
+            // Join off the runtime; interrupted forwards end within a fraction of a second.
             let join = tokio::task::spawn_blocking(move || w.join());
-            let left = until.saturating_duration_since(Instant::now());
-            if tokio::time::timeout(left.max(Duration::from_millis(10)), join)
-                .await
-                .is_err()
-            {
-                tracing::warn!("workers still busy at the drain timeout");
+            if tokio::time::timeout(WORKER_EXIT_GRACE, join).await.is_err() {
+                tracing::warn!("workers still busy after the drain; exiting without them");
                 clean = false;
             }
         }
@@ -423,7 +437,7 @@ impl RunningServer {
         }
         // tonic waits for every connection to close; bound that by the drain timeout.
         let left = until.saturating_duration_since(Instant::now());
-        match tokio::time::timeout(left.max(Duration::from_millis(10)), &mut self.grpc_task).await {
+        match tokio::time::timeout(left.max(CONNECTION_CLOSE_GRACE), &mut self.grpc_task).await {
             Ok(Ok(Ok(()))) => {}
             Ok(Ok(Err(e))) => {
                 tracing::warn!(error = %e, "gRPC server ended with an error");

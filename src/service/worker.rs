@@ -2,7 +2,10 @@
 //! [`Workspace`] and a rayon pool of `threads_per_worker` threads. A worker takes a batch from
 //! the queue and runs its pairs one after another with `pool.install(|| model.forward(..))`;
 //! every pair is computed independently, so its output does not depend on the batch. Before each
-//! pair it re-checks that the client is still waiting and the deadline has not passed. A panic
+//! pair it re-checks that the client is still waiting and the deadline has not passed, and the
+//! forward itself polls the same conditions (and the queue's abort at the end of a drain), so a
+//! pair nobody waits for gives its worker back within one attention block or Sinkhorn
+//! iteration instead of running to the end. A panic
 //! inside the engine fails only that request (INTERNAL): the worker's state (workspace and rayon
 //! pool, which the panic may have left half-written) is replaced by a new one and the worker takes
 //! the next job; everything else queued or in flight is untouched.
@@ -11,7 +14,7 @@ use super::backend::Backend;
 use super::error::ServiceError;
 use super::metrics::Metrics;
 use super::queue::{Batch, JobResult, Queue};
-use crate::engine::{ImageInput, Model, Workspace};
+use crate::engine::{EngineError, ImageInput, Model, Workspace};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -122,30 +125,56 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-fn run_batch(backend: &dyn Backend, st: &mut WorkerState, metrics: &Metrics, batch: Batch) {
+fn run_batch(
+    backend: &dyn Backend,
+    st: &mut WorkerState,
+    metrics: &Metrics,
+    source: &Queue,
+    batch: Batch,
+) {
     let size = batch.jobs.len();
     for job in batch.jobs {
         let start = Instant::now();
+        // Expiry first, as the queue's purge does: a handler whose deadline passed has dropped
+        // its receiver too, and that is a deadline, not a client that went away.
+        if job.expired(start) {
+            metrics.on_skipped_deadline();
+            job.answer_deadline("before compute");
+            continue;
+        }
         if job.cancelled() {
             metrics.on_skipped_cancelled();
             job.span
                 .in_scope(|| tracing::debug!("client went away; skipped"));
             continue;
         }
-        if job.expired(start) {
-            metrics.on_skipped_deadline();
-            job.answer_deadline("before compute");
-            continue;
-        }
         let queue = start.duration_since(job.enqueued);
         let [a, b] = &job.req.images;
         let (a, b, opts) = (a.as_input(), b.as_input(), &job.req.options);
+        let stop = || source.aborted() || job.cancelled() || job.expired(Instant::now());
         let res = catch_unwind(AssertUnwindSafe(|| {
             let ws = &mut st.ws;
-            st.pool.install(|| backend.forward(ws, &a, &b, opts))
+            st.pool.install(|| backend.forward(ws, &a, &b, opts, &stop))
         }));
         let compute = start.elapsed();
         let answer = match res {
+            Ok(Err(EngineError::Interrupted)) => {
+                job.span.in_scope(|| {
+                    tracing::debug!(
+                        compute_us = compute.as_micros() as u64,
+                        "forward interrupted"
+                    )
+                });
+                if source.aborted() {
+                    job.finish(Err(ServiceError::Draining));
+                } else if job.expired(Instant::now()) {
+                    metrics.on_skipped_deadline();
+                    job.answer_deadline("during compute");
+                } else {
+                    metrics.on_skipped_cancelled();
+                }
+                continue;
+            }
             Ok(Ok(output)) => {
                 metrics.on_computed(queue, compute);
                 Ok(JobResult {
@@ -246,7 +275,7 @@ impl WorkerPool {
                         // keeps the worker alive should anything else in it panic (the batch's
                         // unanswered jobs are dropped, their handlers answer INTERNAL).
                         let r = catch_unwind(AssertUnwindSafe(|| {
-                            run_batch(backend.as_ref(), &mut st, &metrics, batch)
+                            run_batch(backend.as_ref(), &mut st, &metrics, &queue, batch)
                         }));
                         if let Err(p) = r {
                             metrics.on_worker_panic();

@@ -114,7 +114,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_keypoints_per_image", "max_batch_pairs", "max_batch_cost", "max_queued_keypoints", "max_queued_requests", "max_message_bytes", "workers", "threads_per_worker", "stream_window", "max_queue_delay_us")
+    __slots__ = ("max_keypoints_per_image", "max_batch_pairs", "max_batch_cost", "max_queued_keypoints", "max_queued_requests", "max_message_bytes", "workers", "threads_per_worker", "stream_window", "max_queue_delay_us", "max_sinkhorn_iterations")
     MAX_KEYPOINTS_PER_IMAGE_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_PAIRS_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_COST_FIELD_NUMBER: _ClassVar[int]
@@ -125,6 +125,7 @@ class ServerLimits(_message.Message):
     THREADS_PER_WORKER_FIELD_NUMBER: _ClassVar[int]
     STREAM_WINDOW_FIELD_NUMBER: _ClassVar[int]
     MAX_QUEUE_DELAY_US_FIELD_NUMBER: _ClassVar[int]
+    MAX_SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     max_keypoints_per_image: int
     max_batch_pairs: int
     max_batch_cost: int
@@ -135,7 +136,8 @@ class ServerLimits(_message.Message):
     threads_per_worker: int
     stream_window: int
     max_queue_delay_us: int
-    def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ...) -> None: ...
+    max_sinkhorn_iterations: int
+    def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
     __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold")
