@@ -4,9 +4,13 @@
 //!
 //!     cargo bench --bench engine -- [--sizes 512,1024,2048,4096,10000] [--threads 1,2]
 //!                                   [--reps 5] [--out docs/bench_engine.md]
+//!                                   [--weights weights/makegnn_rootsift.safetensors]
 //!
 //! Weights are random (PyTorch-style init) at full size: speed does not depend on the values,
-//! except through Sinkhorn early stopping, which the table reports (iterations run).
+//! except through Sinkhorn early stopping, which the table reports (iterations run). With
+//! `--weights`, a second table runs that file on the same keypoints with RootSIFT-like and with
+//! signed unit descriptors (the latter give sharp scores and Sinkhorn's log-domain path), one
+//! thread, and reports the time ratio.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -90,6 +94,130 @@ fn pair(n: usize, dim: usize, seed: u64) -> [(Vec<f32>, Vec<f32>, Vec<f32>); 2] 
     }
     let s: Vec<f32> = (0..n).map(|_| r.next()).collect();
     [(kp0, d0, s.clone()), (kp1, d1, s)]
+}
+
+/// Descriptors of `n` keypoints: RootSIFT-like (sqrt of L1-normalised peaky non-negative
+/// histograms), or signed unit vectors. 70% of image 1's are perturbed copies of image 0's.
+fn descriptors(n: usize, dim: usize, signed: bool, seed: u64) -> [Vec<f32>; 2] {
+    let mut r = Rng(seed * 2654435761 + 29);
+    let hist = |r: &mut Rng| -> Vec<f32> {
+        (0..dim)
+            .map(|_| {
+                if signed {
+                    r.next() - 0.5
+                } else {
+                    r.next().powi(4)
+                }
+            })
+            .collect()
+    };
+    let unit = |v: Vec<f32>| -> Vec<f32> {
+        if signed {
+            let l2 = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            v.iter().map(|x| x / l2).collect()
+        } else {
+            let l1 = v.iter().sum::<f32>().max(1e-12);
+            v.iter().map(|x| (x / l1).sqrt()).collect()
+        }
+    };
+    let (mut d0, mut d1) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let h = hist(&mut r);
+        let seen: Vec<f32> = if i % 10 < 7 {
+            h.iter()
+                .map(|x| {
+                    if signed {
+                        x + 0.1 * (r.next() - 0.5)
+                    } else {
+                        x * (0.7 + 0.6 * r.next())
+                    }
+                })
+                .collect()
+        } else {
+            hist(&mut r)
+        };
+        d0.extend(unit(h));
+        d1.extend(unit(seen));
+    }
+    [d0, d1]
+}
+
+/// The shipped-weights table: per size, RootSIFT-like vs signed descriptors on one thread.
+fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
+    let model = match Model::load(path) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("--weights {path}: {e}");
+            return;
+        }
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    let opts = model.default_options();
+    let dim = model.config().descriptor_dim;
+    let _ = writeln!(
+        md,
+        "\n{path} ({}), one thread, default options; the same keypoints with RootSIFT-like and with signed unit descriptors:\n\n| N | descriptors | ms (median) | matching ms | Sinkhorn iterations | log-domain | signed / RootSIFT |\n|---|---|---|---|---|---|---|",
+        model.info().version
+    );
+    for &n in sizes.iter().filter(|&&n| n <= 4096) {
+        let p = pair(n, dim, n as u64);
+        let mut base = 0.0;
+        for signed in [false, true] {
+            let d = descriptors(n, dim, signed, n as u64);
+            let img = |s: usize| ImageInput {
+                keypoints: &p[s].0,
+                descriptors: &d[s],
+                scores: Some(&p[s].2),
+                width: 640.0,
+                height: 480.0,
+            };
+            let (a, b) = (img(0), img(1));
+            let mut ws = Workspace::default();
+            let mut times = Vec::new();
+            let mut matching = Vec::new();
+            let mut last = None;
+            for _ in 0..reps.max(2) + 1 {
+                let t0 = Instant::now();
+                let out = pool
+                    .install(|| model.forward(&mut ws, &a, &b, &opts))
+                    .expect("forward");
+                times.push(t0.elapsed().as_secs_f64() * 1e3);
+                matching.push(out.times.matching.as_secs_f64() * 1e3);
+                last = Some(out);
+            }
+            times.remove(0); // warm-up
+            matching.remove(0);
+            let ms = median(&mut times);
+            let out = last.expect("ran");
+            let kind = if signed {
+                "signed unit"
+            } else {
+                "RootSIFT-like"
+            };
+            let ratio = if signed {
+                format!("{:.2}", ms / base)
+            } else {
+                base = ms;
+                String::new()
+            };
+            eprintln!(
+                "weights n={n:5} {kind:13}: {ms:8.1} ms, matching {:.1} ms, {} iterations, log-domain {}",
+                median(&mut matching),
+                out.sinkhorn_iterations,
+                out.sinkhorn_log_domain
+            );
+            let _ = writeln!(
+                md,
+                "| {n} | {kind} | {ms:.1} | {:.1} | {} | {} | {ratio} |",
+                median(&mut matching),
+                out.sinkhorn_iterations,
+                if out.sinkhorn_log_domain { "yes" } else { "no" }
+            );
+        }
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -403,6 +531,9 @@ fn main() {
                 l / s
             );
         }
+    }
+    if let Some(w) = get("--weights") {
+        descriptor_kinds(&w, &sizes, reps, &mut md);
     }
     if let Err(e) = std::fs::write(&out_path, &md) {
         eprintln!("cannot write {out_path}: {e}");
