@@ -282,6 +282,9 @@ mod x86 {
 
     #[target_feature(enable = "avx512f")]
     unsafe fn exp2_512(x: __m512) -> __m512 {
+        // Below 2^-126 the result is 0, as in `exp2_scalar`: a denormal here would slow every
+        // later multiply that reads it (sharp attention produces many such weights).
+        let lo_mask = _mm512_cmp_ps_mask(x, _mm512_set1_ps(EXP2_LO), _CMP_LT_OQ);
         let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_LO - 1.0));
         let n = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
         let r = _mm512_sub_ps(x, n);
@@ -291,8 +294,7 @@ mod x86 {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[2]));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[1]));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(E2[0]));
-        // p * 2^n; n <= -127 gives a denormal or 0, well below anything that matters here.
-        _mm512_scalef_ps(p, n)
+        _mm512_mask_mov_ps(_mm512_scalef_ps(p, n), lo_mask, _mm512_setzero_ps())
     }
 
     #[target_feature(enable = "avx512f")]
