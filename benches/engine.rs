@@ -10,7 +10,9 @@
 //! except through Sinkhorn early stopping, which the table reports (iterations run). With
 //! `--weights`, a second table runs that file on the same keypoints with RootSIFT-like and with
 //! signed unit descriptors (the latter give sharp scores and Sinkhorn's log-domain path), one
-//! thread, and reports the time ratio.
+//! thread, and reports the time ratio, then on real RootSIFT features of Oxford graffiti 1 -> 3
+//! (`benches/data/graf_rootsift_2048.safetensors`, written by `benches/make_features.py`) with
+//! the ratio to the FLOP bound.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -142,6 +144,86 @@ fn descriptors(n: usize, dim: usize, signed: bool, seed: u64) -> [Vec<f32>; 2] {
     [d0, d1]
 }
 
+/// One image's features: keypoints, descriptors, scores, width, height.
+type ImageFeatures = (Vec<f32>, Vec<f32>, Vec<f32>, f32, f32);
+/// A real pair's features, top `n` per image.
+type Features = [ImageFeatures; 2];
+
+/// Median total and matching-stage ms of `reps` forwards after a warm-up, and the last output.
+fn timed(
+    model: &Model,
+    pool: &rayon::ThreadPool,
+    a: &ImageInput,
+    b: &ImageInput,
+    opts: &MatchOptions,
+    reps: usize,
+) -> (f64, f64, makegnn::engine::MatchOutput) {
+    let mut ws = Workspace::default();
+    let (mut times, mut matching) = (Vec::new(), Vec::new());
+    let mut last = None;
+    for _ in 0..reps.max(2) + 1 {
+        let t0 = Instant::now();
+        let out = pool
+            .install(|| model.forward(&mut ws, a, b, opts))
+            .expect("forward");
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        matching.push(out.times.matching.as_secs_f64() * 1e3);
+        last = Some(out);
+    }
+    times.remove(0); // warm-up
+    matching.remove(0);
+    (
+        median(&mut times),
+        median(&mut matching),
+        last.expect("ran"),
+    )
+}
+
+fn real_features(n: usize) -> Option<Features> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/benches/data/graf_rootsift_2048.safetensors"
+    );
+    let bytes = std::fs::read(path).ok()?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).ok()?;
+    let f32s = |name: &str| -> Option<Vec<f32>> {
+        let t = st.tensor(name).ok()?;
+        Some(match t.dtype() {
+            safetensors::Dtype::F16 => t
+                .data()
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            _ => t
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        })
+    };
+    let mut out: Vec<ImageFeatures> = Vec::new();
+    for s in 0..2 {
+        let (k, d, sc, size) = (
+            f32s(&format!("kpts{s}"))?,
+            f32s(&format!("desc{s}"))?,
+            f32s(&format!("scores{s}"))?,
+            f32s(&format!("size{s}"))?,
+        );
+        let m = n.min(sc.len());
+        let dim = d.len() / sc.len();
+        out.push((
+            k[..2 * m].to_vec(),
+            d[..m * dim].to_vec(),
+            sc[..m].to_vec(),
+            size[0],
+            size[1],
+        ));
+    }
+    let b = out.pop()?;
+    let a = out.pop()?;
+    Some([a, b])
+}
+
 /// The shipped-weights table: per size, RootSIFT-like vs signed descriptors on one thread.
 fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
     let model = match Model::load(path) {
@@ -175,23 +257,7 @@ fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
                 height: 480.0,
             };
             let (a, b) = (img(0), img(1));
-            let mut ws = Workspace::default();
-            let mut times = Vec::new();
-            let mut matching = Vec::new();
-            let mut last = None;
-            for _ in 0..reps.max(2) + 1 {
-                let t0 = Instant::now();
-                let out = pool
-                    .install(|| model.forward(&mut ws, &a, &b, &opts))
-                    .expect("forward");
-                times.push(t0.elapsed().as_secs_f64() * 1e3);
-                matching.push(out.times.matching.as_secs_f64() * 1e3);
-                last = Some(out);
-            }
-            times.remove(0); // warm-up
-            matching.remove(0);
-            let ms = median(&mut times);
-            let out = last.expect("ran");
+            let (ms, matching_ms, out) = timed(&model, &pool, &a, &b, &opts, reps);
             let kind = if signed {
                 "signed unit"
             } else {
@@ -204,19 +270,56 @@ fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
                 String::new()
             };
             eprintln!(
-                "weights n={n:5} {kind:13}: {ms:8.1} ms, matching {:.1} ms, {} iterations, log-domain {}",
-                median(&mut matching),
+                "weights n={n:5} {kind:13}: {ms:8.1} ms, matching {matching_ms:.1} ms, {} iterations, log-domain {}",
                 out.sinkhorn_iterations,
                 out.sinkhorn_log_domain
             );
             let _ = writeln!(
                 md,
-                "| {n} | {kind} | {ms:.1} | {:.1} | {} | {} | {ratio} |",
-                median(&mut matching),
+                "| {n} | {kind} | {ms:.1} | {matching_ms:.1} | {} | {} | {ratio} |",
                 out.sinkhorn_iterations,
                 if out.sinkhorn_log_domain { "yes" } else { "no" }
             );
         }
+    }
+    let g = gemm_gflops(1, &pool);
+    let peak = g.0.max(g.1);
+    let _ = writeln!(
+        md,
+        "\nThe same file on real RootSIFT features (OpenCV SIFT, top N by response) of Oxford graffiti 1 -> 3, one thread; FLOP bound at the GEMM throughput measured in the same run ({peak:.1} GFLOP/s):\n\n| N | ms (median) | matching ms | Sinkhorn iterations | matches | GFLOP | ratio to FLOP bound |\n|---|---|---|---|---|---|---|"
+    );
+    for &n in sizes.iter().filter(|&&n| n <= 2048) {
+        let Some(f) = real_features(n) else {
+            eprintln!(
+                "no benches/data/graf_rootsift_2048.safetensors: run benches/make_features.py"
+            );
+            return;
+        };
+        let img = |s: usize| ImageInput {
+            keypoints: &f[s].0,
+            descriptors: &f[s].1,
+            scores: Some(&f[s].2),
+            width: f[s].3,
+            height: f[s].4,
+        };
+        let (a, b) = (img(0), img(1));
+        let (ms, matching_ms, out) = timed(&model, &pool, &a, &b, &opts, reps);
+        let (m0, m1) = (a.len(), b.len());
+        let flops = model.flops(m0, m1, &opts, out.sinkhorn_iterations);
+        let bound_ms = flops / (peak * 1e6);
+        let matches = out.matches0.iter().filter(|&&m| m >= 0).count();
+        eprintln!(
+            "real graf n={n}: {ms:.1} ms, {} iterations, {matches} matches, {:.2}x FLOP bound",
+            out.sinkhorn_iterations,
+            ms / bound_ms
+        );
+        let _ = writeln!(
+            md,
+            "| {n} | {ms:.1} | {matching_ms:.1} | {} | {matches} | {:.1} | {:.2}x |",
+            out.sinkhorn_iterations,
+            flops / 1e9,
+            ms / bound_ms
+        );
     }
 }
 
