@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-command benchmark of the matching service (issue 5): builds release, exports the pairs,
+# One-command benchmark of the matching service: builds release, exports the pairs,
 # measures the engine-only baseline, starts the server with the shipped weights, runs a
 # concurrency sweep, a rate sweep at fractions of the measured peak and one MatchStream run,
 # stops the server, runs the PyTorch reference on the same pairs and threads, then writes the
@@ -7,7 +7,7 @@
 #
 #     loadtest/bench.sh                    # about 8 minutes after the build, on 2 cores
 #
-# Knobs (environment): PYTHON (default /work/.cache/venv/bin/python; needs torch, numpy,
+# Knobs (environment): PYTHON (default python3; the training venv of train/README.md has torch, numpy,
 # matplotlib), WEIGHTS, KEYPOINTS (1024), PAIRS (16 distinct pairs), DURATION (20s per run),
 # WARMUP (3s), OVERLOAD_WARMUP (15s, for runs above the peak so the queue fills first),
 # CONCURRENCY ("1 2 4 8 16"), RATES ("25 50 80 100 110 150", % of peak), TORCH_SECONDS (30),
@@ -18,7 +18,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
-PYTHON=${PYTHON:-/work/.cache/venv/bin/python}
+PYTHON=${PYTHON:-python3}
 WEIGHTS=${WEIGHTS:-weights/makegnn_rootsift.safetensors}
 KEYPOINTS=${KEYPOINTS:-1024}
 PAIRS=${PAIRS:-16}

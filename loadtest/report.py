@@ -100,7 +100,7 @@ def section(r, results, peak, img_rel):
              f"(RootSIFT-like, 80% overlap), {m.get('pairs', '?')} distinct pairs; the load generator runs on "
              f"the same cores at nice {m.get('client_nice', 0)}. Raw JSON: `{r['dir']}`.")
     L.append("")
-    L.append("### Checks (issue 5)")
+    L.append("### Checks")
     L.append("")
     L.append("| check | result | detail |\n|---|---|---|")
     for name, ok, detail in results:

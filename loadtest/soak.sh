@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Bounded soak test (issue 7): the release server on loopback with the shipped weights, an
+# Bounded soak test: the release server on loopback with the shipped weights, an
 # open-loop load at a sustainable fraction of the measured peak for DURATION, plus a "churn"
 # client whose requests carry a deadline too short to be met (they expire in the queue or are
 # answered DEADLINE_EXCEEDED: the cancellation and deadline paths run all the time). The
