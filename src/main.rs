@@ -88,7 +88,8 @@ struct ServeArgs {
     #[arg(long, env = "MAKEGNN_MAX_KEYPOINTS", default_value_t = Limits::default().max_keypoints_per_image)]
     max_keypoints: usize,
     /// Admission bound: most cost admitted and not yet answered (queued or being computed), in
-    /// keypoint units: both images' keypoints plus a thousandth of that per Sinkhorn iteration.
+    /// keypoint units: both images' keypoints plus a thousandth of that per Sinkhorn iteration of
+    /// the request's budget.
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_KEYPOINTS", default_value_t = Limits::default().max_queued_keypoints)]
     max_queued_keypoints: usize,
     /// Largest Sinkhorn iteration budget a request may ask for (at most 10000).

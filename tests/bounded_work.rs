@@ -8,7 +8,7 @@ mod common;
 mod server;
 
 #[allow(unused_imports)] // the server helpers reach them through the crate root
-use common::{fixture_dir, load_model, Cases};
+use common::{fixture_dir, free_port, load_model, sigterm_and_wait, Cases};
 use makegnn::client::{image_f32, proto, Client};
 use server::*;
 use std::process::{Command, Stdio};
@@ -150,14 +150,6 @@ async fn a_request_over_the_iteration_cap_or_the_capacity_is_invalid() {
     t.server.shutdown().await;
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_unbounded_work_exits_within_the_drain_timeout() {
     let port = free_port();
@@ -215,22 +207,8 @@ async fn sigterm_under_unbounded_work_exits_within_the_drain_timeout() {
     // Let both reach a worker, then ask the server to stop.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let _ = c.model_info().await;
-    let st = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > Duration::from_secs(12) {
-            let _ = child.kill();
-            panic!("still running 12 s after SIGTERM with --drain-timeout 5s");
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
+    // --drain-timeout 5s: the exit must follow within 12 s.
+    let status = sigterm_and_wait(&mut child, Duration::from_secs(12)).await;
     assert!(status.success(), "{status:?}");
     for h in heavy {
         let err = h.await.unwrap().expect_err("interrupted by the shutdown");

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::fixture_dir;
+use common::{fixture_dir, free_port, sigterm_and_wait};
 use makegnn::client::{proto, Client};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -11,11 +11,6 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 
 const BIN: &str = env!("CARGO_BIN_EXE_makegnn");
-
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    l.local_addr().unwrap().port()
-}
 
 #[test]
 fn info_prints_config() {
@@ -243,21 +238,6 @@ async fn serve_answers_then_drains_on_sigterm() {
         .unwrap();
     assert_eq!(r.id, "bin");
     assert_eq!(r.matches0.len(), 1);
-    let st = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "no exit after SIGTERM"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
+    let status = sigterm_and_wait(&mut child, Duration::from_secs(30)).await;
     assert_eq!(status.code(), Some(0));
 }

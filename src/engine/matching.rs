@@ -214,6 +214,12 @@ impl Matcher {
     }
 }
 
+/// The stopping rule of both Sinkhorn forms: every chunk's worst relative row-marginal error
+/// (before this iteration's row update) is below `tol` (0: never stop early).
+fn converged(err: &[f32], tol: f32) -> bool {
+    tol > 0.0 && err.iter().copied().fold(0.0f32, f32::max) < tol
+}
+
 /// How the scaling-form loop ended.
 enum Outcome {
     /// Ran this many iterations (stopped at the tolerance or at the budget).
@@ -293,8 +299,7 @@ fn sinkhorn_scaling(
         if !ok {
             return Outcome::OutOfRange;
         }
-        let worst = err.iter().copied().fold(0.0f32, f32::max);
-        if tol > 0.0 && worst < tol {
+        if converged(err, tol) {
             return Outcome::Converged(t + 1);
         }
     }
@@ -389,8 +394,7 @@ fn sinkhorn_log(
                     *vj = log_nu(cols.start + jj) - (mx[jj] + s[jj].ln());
                 }
             });
-        let worst = err.iter().copied().fold(0.0f32, f32::max);
-        if tol > 0.0 && worst < tol {
+        if converged(err, tol) {
             return Ok(t + 1);
         }
     }

@@ -51,8 +51,8 @@ impl Default for Limits {
             stream_window: 32,
             max_message_bytes: 32 << 20,
             max_id_bytes: 256,
-            // Ten times the default budget. Sinkhorn stops at its tolerance long before that on
-            // real pairs; a larger budget only lets one request hold a worker longer.
+            // Ten times the default budget: a larger one only lets one request hold a worker
+            // longer (with the shipped weights real pairs run the whole default budget).
             max_sinkhorn_iterations: 1000,
         }
     }

@@ -63,7 +63,9 @@ impl DecodedRequest {
 }
 
 /// Sinkhorn iterations that cost about as much as the rest of a forward. Both grow with the
-/// product of the keypoint counts, so the ratio holds at any size (`docs/benchmarks.md`).
+/// product of the keypoint counts; the scaling form's iteration is about this share of a forward
+/// (`docs/benchmarks.md`, shipped weights), the log-domain form's several times more, so a
+/// budget that falls back is undercounted.
 pub const SINKHORN_ITERATIONS_PER_FORWARD: usize = 1000;
 
 /// Cost of a pair in keypoint units, the unit of admission and batching: the keypoints of both

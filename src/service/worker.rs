@@ -13,7 +13,7 @@
 use super::backend::Backend;
 use super::error::ServiceError;
 use super::metrics::Metrics;
-use super::queue::{Batch, JobResult, Queue};
+use super::queue::{Batch, Job, JobResult, Queue};
 use crate::engine::{EngineError, ImageInput, Model, Workspace};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc;
@@ -125,6 +125,30 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
+/// Whether nobody waits for `job`'s answer any more: the drain was aborted, its deadline has
+/// passed, or its client went away. The worker checks it before a forward, and the forward polls
+/// it (its [`crate::engine::Interrupt`]).
+fn unwanted(job: &Job, source: &Queue, now: Instant) -> bool {
+    source.aborted() || job.expired(now) || job.cancelled()
+}
+
+/// Answer an [`unwanted`] job by why: UNAVAILABLE after an aborted drain, DEADLINE_EXCEEDED once
+/// its deadline has passed, nothing for a client that went away. Expiry before cancellation, as
+/// the queue's purge does: a handler whose deadline passed has dropped its receiver too, and that
+/// is a deadline, not a client that went away.
+fn abandon(job: Job, source: &Queue, metrics: &Metrics, stage: &'static str) {
+    if source.aborted() {
+        job.finish(Err(ServiceError::Draining));
+    } else if job.expired(Instant::now()) {
+        metrics.on_skipped_deadline();
+        job.answer_deadline(stage);
+    } else {
+        metrics.on_skipped_cancelled();
+        job.span
+            .in_scope(|| tracing::debug!(stage, "client went away; skipped"));
+    }
+}
+
 fn run_batch(
     backend: &dyn Backend,
     st: &mut WorkerState,
@@ -135,23 +159,14 @@ fn run_batch(
     let size = batch.jobs.len();
     for job in batch.jobs {
         let start = Instant::now();
-        // Expiry first, as the queue's purge does: a handler whose deadline passed has dropped
-        // its receiver too, and that is a deadline, not a client that went away.
-        if job.expired(start) {
-            metrics.on_skipped_deadline();
-            job.answer_deadline("before compute");
-            continue;
-        }
-        if job.cancelled() {
-            metrics.on_skipped_cancelled();
-            job.span
-                .in_scope(|| tracing::debug!("client went away; skipped"));
+        if unwanted(&job, source, start) {
+            abandon(job, source, metrics, "before compute");
             continue;
         }
         let queue = start.duration_since(job.enqueued);
         let [a, b] = &job.req.images;
         let (a, b, opts) = (a.as_input(), b.as_input(), &job.req.options);
-        let stop = || source.aborted() || job.cancelled() || job.expired(Instant::now());
+        let stop = || unwanted(&job, source, Instant::now());
         let res = catch_unwind(AssertUnwindSafe(|| {
             let ws = &mut st.ws;
             st.pool.install(|| backend.forward(ws, &a, &b, opts, &stop))
@@ -165,14 +180,7 @@ fn run_batch(
                         "forward interrupted"
                     )
                 });
-                if source.aborted() {
-                    job.finish(Err(ServiceError::Draining));
-                } else if job.expired(Instant::now()) {
-                    metrics.on_skipped_deadline();
-                    job.answer_deadline("during compute");
-                } else {
-                    metrics.on_skipped_cancelled();
-                }
+                abandon(job, source, metrics, "during compute");
                 continue;
             }
             Ok(Ok(output)) => {

@@ -1,9 +1,37 @@
-//! Shared helpers of the integration tests: reading the parity fixtures.
+//! Shared helpers of the integration tests: reading the parity fixtures, running the binary.
 #![allow(dead_code)]
 
 use makegnn::engine::{ImageInput, MatchOptions, Model};
 use safetensors::tensor::{Dtype, SafeTensors};
 use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+/// A free TCP port on 127.0.0.1 (bound, then released for the binary under test).
+pub fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+/// Send SIGTERM to `child` and wait for its exit; past `limit` it is killed and the test fails.
+pub async fn sigterm_and_wait(child: &mut Child, limit: Duration) -> ExitStatus {
+    let st = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("still running {limit:?} after SIGTERM");
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
 
 pub fn fixture_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
