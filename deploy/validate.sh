@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Validate deploy/ without a cluster or a Docker engine:
-#   1. hadolint on deploy/Dockerfile;
+#   1. hadolint on deploy/Dockerfile and deploy/Dockerfile.client;
 #   2. every kustomization rendered (deploy/tools/render.py; kubectl kustomize is not needed) and
 #      validated with kubernetes-validate --strict against the oldest Kubernetes the manifests
 #      support (1.30: native preStop sleep) and the newest schemas shipped; CRD objects
@@ -25,15 +25,16 @@ fi
 PY="$VENV/bin/python"
 K8S_VERSIONS="${MAKEGNN_K8S_VERSIONS:-1.30.0 1.37.0}"
 
-echo "== hadolint deploy/Dockerfile"
+echo "== hadolint deploy/Dockerfile deploy/Dockerfile.client"
 "$VENV/bin/hadolint" --failure-threshold info deploy/Dockerfile
+"$VENV/bin/hadolint" --failure-threshold info deploy/Dockerfile.client
 echo "ok"
 
 OUT="$(mktemp -d)"
 trap 'rm -rf "$OUT"' EXIT
 mkdir "$OUT/builtin"
 echo "== kustomizations (rendered) -> kubernetes-validate --strict ($K8S_VERSIONS)"
-for k in base overlays/example overlays/example-queue-time; do
+for k in base overlays/example overlays/example-queue-time mapping; do
   name="${k//\//-}"
   "$PY" deploy/tools/render.py "deploy/k8s/$k" > "$OUT/$name.all.yaml"
   # Built-in kinds only; CRDs (monitoring.coreos.com) are validated by deploy/tests.
@@ -49,7 +50,7 @@ done
 for v in $K8S_VERSIONS; do
   log="$OUT/kv-$v.log"
   if ! "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "$OUT"/builtin/*.yaml deploy/k8s/base/{deployment,service,pdb,hpa}.yaml \
-       deploy/k8s/overlays/example/namespace.yaml > "$log" 2>&1 || grep -q "Couldn't find schema" "$log"; then
+       deploy/k8s/overlays/example/namespace.yaml deploy/k8s/mapping/merge-job.yaml > "$log" 2>&1 || grep -q "Couldn't find schema" "$log"; then
     cat "$log"
     echo "kubernetes-validate failed for $v"
     exit 1

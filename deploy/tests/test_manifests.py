@@ -506,3 +506,93 @@ def test_live_sigterm_drains_within_the_grace_period(server):
     except subprocess.TimeoutExpired:
         pytest.fail(f"still running {grace} s after SIGTERM")
     assert rc == 0, proc.stderr.read()
+
+
+# ---------------------------------------------------------------- the mapping Job
+
+
+MAPPING = render.render(DEPLOY / "k8s" / "mapping")
+MERGE_JOB = yaml.safe_load((DEPLOY / "k8s" / "mapping" / "merge-job.yaml").read_text())
+
+
+def _expand(arg: str, env: dict) -> str:
+    """Kubernetes' $(VAR) expansion of container args."""
+    return re.sub(r"\$\(([A-Za-z_][A-Za-z0-9_]*)\)", lambda m: env.get(m.group(1), m.group(0)), arg)
+
+
+def _client_parser():
+    sys.path.insert(0, str(ROOT / "clients" / "python" / "src"))
+    try:
+        from makegnn_client.match_pairs import _match_parser
+    except ImportError as e:  # grpcio / numpy missing in this venv
+        pytest.skip(f"makegnn_client not importable here: {e}")
+    return _match_parser()
+
+
+def test_mapping_job_shards_cover_the_pairs_once():
+    job = next(o for o in MAPPING if o["kind"] == "Job")
+    spec = job["spec"]
+    assert spec["completionMode"] == "Indexed"
+    n = spec["completions"]
+    c = spec["template"]["spec"]["containers"][0]
+    env = {e["name"]: e for e in c["env"]}
+    assert env["SHARDS"]["value"] == str(n), "SHARDS must equal spec.completions"
+    assert env["SHARD_INDEX"]["valueFrom"]["fieldRef"]["fieldPath"] == (
+        "metadata.annotations['batch.kubernetes.io/job-completion-index']"
+    )
+    assert spec["template"]["spec"]["restartPolicy"] == "Never"  # backoffLimitPerIndex needs it
+    parser = _client_parser()
+    outputs = set()
+    shards = set()
+    for i in range(n):
+        values = {"SHARD_INDEX": str(i), "SHARDS": env["SHARDS"]["value"]}
+        args = parser.parse_args([_expand(a, values) for a in c["args"]])
+        assert args.shard == (i, n)
+        shards.add(args.shard)
+        outputs.add(args.matches)
+        assert args.matches.startswith("/data/") and args.features.startswith("/data/")
+    assert len(outputs) == n and len(shards) == n  # one file per shard, every shard once
+
+
+def test_mapping_job_targets_the_matcher_service():
+    job = next(o for o in MAPPING if o["kind"] == "Job")
+    c = job["spec"]["template"]["spec"]["containers"][0]
+    server = next(a.split("=", 1)[1] for a in c["args"] if a.startswith("--server="))
+    host, port = server.rsplit(":", 1)
+    svc = next(o for o in RENDERED["base"] if o["kind"] == "Service")
+    assert host == svc["metadata"]["name"]
+    assert svc["spec"]["clusterIP"] == "None", "the workers spread over pods by resolving the headless Service"
+    assert int(port) in {p["port"] for p in svc["spec"]["ports"] if p["name"] == "grpc"}
+
+
+def test_mapping_volume_and_images():
+    pvc = next(o for o in MAPPING if o["kind"] == "PersistentVolumeClaim")
+    for job in (next(o for o in MAPPING if o["kind"] == "Job"), MERGE_JOB):
+        pod = job["spec"]["template"]["spec"]
+        assert pod["volumes"][0]["persistentVolumeClaim"]["claimName"] == pvc["metadata"]["name"]
+        c = pod["containers"][0]
+        assert c["image"] == "makegnn-client:0.1.0"
+        assert c["volumeMounts"][0]["mountPath"] == "/data"
+        assert pod["securityContext"]["runAsNonRoot"] is True
+    assert "ReadWriteMany" in pvc["spec"]["accessModes"]
+    # the merge reads what the shards write
+    merge_cmd = MERGE_JOB["spec"]["template"]["spec"]["containers"][0]["args"][0]
+    job = next(o for o in MAPPING if o["kind"] == "Job")
+    out = next(a.split("=", 1)[1] for a in job["spec"]["template"]["spec"]["containers"][0]["args"] if a.startswith("--matches="))
+    assert out.replace("$(SHARD_INDEX)", "*") in merge_cmd
+
+
+def test_client_dockerfile_installs_the_entry_point():
+    text = (DEPLOY / "Dockerfile.client").read_text()
+    assert 'ENTRYPOINT ["makegnn-match-pairs"]' in text
+    pyproject = (ROOT / "clients" / "python" / "pyproject.toml").read_text()
+    assert 'makegnn-match-pairs = "makegnn_client.match_pairs:main"' in pyproject
+    assert "USER 65532" in text
+    # What it copies passes its own ignore file (BuildKit: Dockerfile.client.dockerignore).
+    ignore = [l.strip() for l in (DEPLOY / "Dockerfile.client.dockerignore").read_text().splitlines()
+              if l.strip() and not l.startswith("#")]
+    assert ignore[0] == "*"
+    allowed = {l[1:].rstrip("/") for l in ignore if l.startswith("!")}
+    for line in re.findall(r"^COPY (.+)$", text, re.M):
+        src = line.split()[0]
+        assert src.rstrip("/") in allowed and (ROOT / src).is_dir(), src
