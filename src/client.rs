@@ -147,6 +147,16 @@ impl Client {
         Ok(self.inner.match_stream(r).await?.into_inner())
     }
 
+    /// Match one query against several references in one call (`MatchOneToMany`): results in
+    /// reference order, each as `match_pair` would return it.
+    pub async fn match_one_to_many(
+        &mut self,
+        req: proto::OneToManyRequest,
+    ) -> Result<proto::OneToManyResponse, Status> {
+        let r = self.request(req);
+        Ok(self.inner.match_one_to_many(r).await?.into_inner())
+    }
+
     pub async fn model_info(&mut self) -> Result<proto::ModelInfo, Status> {
         let r = self.request(proto::GetModelInfoRequest {});
         Ok(self.inner.get_model_info(r).await?.into_inner())

@@ -95,6 +95,9 @@ struct ServeArgs {
     /// Largest Sinkhorn iteration budget a request may ask for (at most 10000).
     #[arg(long, env = "MAKEGNN_MAX_SINKHORN_ITERATIONS", default_value_t = Limits::default().max_sinkhorn_iterations)]
     max_sinkhorn_iterations: usize,
+    /// Most references of one MatchOneToMany call (at most --max-queued-requests).
+    #[arg(long, env = "MAKEGNN_MAX_REFERENCES", default_value_t = Limits::default().max_references)]
+    max_references: usize,
     /// Admission bound: most requests admitted and not yet answered (queued or being computed).
     #[arg(long, env = "MAKEGNN_MAX_QUEUED_REQUESTS", default_value_t = Limits::default().max_queued_requests)]
     max_queued_requests: usize,
@@ -293,6 +296,7 @@ fn serve(a: ServeArgs) -> ExitCode {
             stream_window: a.stream_window,
             max_message_bytes: a.max_message_bytes,
             max_sinkhorn_iterations: a.max_sinkhorn_iterations,
+            max_references: a.max_references,
             ..Limits::default()
         },
         drain_timeout: a.drain_timeout,

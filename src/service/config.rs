@@ -31,6 +31,9 @@ pub struct Limits {
     /// Largest Sinkhorn iteration budget a request may ask for (more: INVALID_ARGUMENT). The
     /// budget is also part of a request's admission cost (`decode::request_cost`).
     pub max_sinkhorn_iterations: usize,
+    /// Most references of one MatchOneToMany call (each is one admitted request, so a call
+    /// with more than `max_queued_requests` could never be admitted either).
+    pub max_references: usize,
 }
 
 impl Default for Limits {
@@ -54,6 +57,8 @@ impl Default for Limits {
             // Ten times the default budget: a larger one only lets one request hold a worker
             // longer (with the shipped weights real pairs run the whole default budget).
             max_sinkhorn_iterations: 1000,
+            // A retrieval shortlist: localization backends send 5 to 50 references.
+            max_references: 32,
         }
     }
 }
@@ -187,6 +192,7 @@ pub fn check_limits(l: &Limits) -> Result<(), String> {
         ("max_batch_cost", l.max_batch_cost),
         ("stream_window", l.stream_window),
         ("max_message_bytes", l.max_message_bytes),
+        ("max_references", l.max_references),
     ];
     for (name, v) in positive {
         if v == 0 {

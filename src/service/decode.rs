@@ -275,6 +275,83 @@ pub fn decode_planned(
     })
 }
 
+/// Check a MatchOneToMany call like [`plan_request`] checks a pair: the id, the number of
+/// references, every image's keypoint count and the options; one [`Plan`] per reference.
+pub fn plan_one_to_many(
+    model: &Model,
+    limits: &Limits,
+    req: &proto::OneToManyRequest,
+) -> Result<Vec<Plan>, ServiceError> {
+    if req.id.len() > limits.max_id_bytes {
+        return Err(ServiceError::invalid(
+            "id",
+            format!(
+                "{} bytes exceed the limit of {}",
+                req.id.len(),
+                limits.max_id_bytes
+            ),
+        ));
+    }
+    let k = req.references.len();
+    let most = limits.max_references.min(limits.max_queued_requests);
+    if k == 0 || k > most {
+        return Err(ServiceError::invalid(
+            "references",
+            format!("{k} references; this server takes 1 to {most} per call"),
+        ));
+    }
+    let n0 = keypoint_count("query", req.query.as_ref(), limits)?;
+    let options = decode_options(model.default_options(), req.options.as_ref(), limits)?;
+    model.validate_options(&options)?;
+    let mut plans = Vec::with_capacity(k);
+    let mut total = 0usize;
+    for (i, r) in req.references.iter().enumerate() {
+        let n1 = keypoint_count(&format!("references[{i}]"), Some(r), limits)?;
+        let cost = request_cost(n0, n1, options.sinkhorn_iters);
+        total = total.saturating_add(cost);
+        plans.push(Plan {
+            options: options.clone(),
+            cost,
+        });
+    }
+    if total > limits.max_queued_keypoints {
+        return Err(ServiceError::invalid(
+            "references",
+            format!(
+                "the {k} pairs cost {total} keypoint units together, more than this server ever \
+                 admits at once ({}); send fewer references, keypoints or iterations",
+                limits.max_queued_keypoints
+            ),
+        ));
+    }
+    Ok(plans)
+}
+
+/// Decode a planned MatchOneToMany call (see [`plan_one_to_many`]) into one request per
+/// reference, `"<id>/<k>"`, each holding its own copy of the query decoded once.
+pub fn decode_one_to_many(
+    model: &Model,
+    req: proto::OneToManyRequest,
+    plans: Vec<Plan>,
+) -> Result<Vec<DecodedRequest>, ServiceError> {
+    let dim = model.config().descriptor_dim;
+    let query = decode_image("query", req.query, dim)?;
+    model.validate_image("query", &query.as_input())?;
+    let mut out = Vec::with_capacity(plans.len());
+    for (i, (r, plan)) in req.references.into_iter().zip(plans).enumerate() {
+        let which = format!("references[{i}]");
+        let b = decode_image(&which, Some(r), dim)?;
+        model.validate_image(&which, &b.as_input())?;
+        out.push(DecodedRequest {
+            id: format!("{}/{i}", req.id),
+            images: [query.clone(), b],
+            options: plan.options,
+            cost: plan.cost,
+        });
+    }
+    Ok(out)
+}
+
 /// [`plan_request`] then [`decode_planned`]: one request, fully checked.
 pub fn decode_request(
     model: &Model,

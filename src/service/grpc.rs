@@ -5,7 +5,7 @@
 use super::admission::Admission;
 use super::config::{Limits, Threads};
 use super::deadline::{effective_deadline, Arrival};
-use super::decode::{decode_planned, plan_request};
+use super::decode::{decode_one_to_many, decode_planned, plan_one_to_many, plan_request};
 use super::error::{RejectReason, ServiceError};
 use super::metrics::Metrics;
 use super::proto::{self, matcher_server::Matcher};
@@ -169,6 +169,80 @@ impl Shared {
         Ok(to_response(id, result))
     }
 
+    /// A MatchOneToMany call: plan every pair, admit all of them or none, decode the query once,
+    /// queue the K jobs together and await them all (bounded by the deadline).
+    async fn run_one_to_many(
+        &self,
+        req: proto::OneToManyRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::OneToManyResponse, ServiceError> {
+        let res = self.run_one_to_many_inner(req, deadline).await;
+        if let Err(e) = &res {
+            if let Some(r) = reject_reason(e) {
+                self.metrics.on_rejected(r);
+            }
+            tracing::debug!(error = %e, "request failed");
+        }
+        res
+    }
+
+    async fn run_one_to_many_inner(
+        &self,
+        req: proto::OneToManyRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::OneToManyResponse, ServiceError> {
+        if self.admission.is_draining() {
+            return Err(ServiceError::Draining);
+        }
+        if !self.admission.is_ready() {
+            return Err(ServiceError::NotReady);
+        }
+        let plans = plan_one_to_many(&self.model, &self.limits, &req)?;
+        // All or none: a refusal drops the permits taken so far, leaving nothing queued.
+        let permits = plans
+            .iter()
+            .map(|p| self.admission.try_admit(p.cost))
+            .collect::<Result<Vec<_>, _>>()?;
+        let id = req.id.clone();
+        let decoded = decode_one_to_many(&self.model, req, plans)?;
+        let queued_at = Instant::now();
+        let mut pending = Vec::with_capacity(decoded.len());
+        for (d, permit) in decoded.into_iter().zip(permits) {
+            let (tx, rx) = oneshot::channel();
+            let pair_id = d.id.clone();
+            self.queue
+                .push(Job::new(d, permit, deadline, tx, tracing::Span::current()))?;
+            pending.push((pair_id, rx));
+        }
+        let mut results = Vec::with_capacity(pending.len());
+        for (pair_id, rx) in pending {
+            let answer = match deadline {
+                None => rx.await,
+                Some(d) => {
+                    tokio::select! {
+                        r = rx => r,
+                        _ = tokio::time::sleep_until(d.into()) => {
+                            // Dropping the receivers makes the workers skip what is left.
+                            return Err(ServiceError::DeadlineExceeded {
+                                stage: "waiting for the results",
+                                waited_ms: queued_at.elapsed().as_millis() as u64,
+                            });
+                        }
+                    }
+                }
+            };
+            let result = answer.map_err(|_| {
+                if self.admission.is_draining() {
+                    ServiceError::Draining
+                } else {
+                    ServiceError::Internal("the request was dropped by the worker pool".into())
+                }
+            })??;
+            results.push(to_response(pair_id, result));
+        }
+        Ok(proto::OneToManyResponse { id, results })
+    }
+
     fn model_info(&self) -> proto::ModelInfo {
         let (cfg, info, l) = (self.model.config(), self.model.info(), &self.limits);
         proto::ModelInfo {
@@ -193,6 +267,7 @@ impl Shared {
                 stream_window: l.stream_window as u32,
                 max_queue_delay_us: l.max_queue_delay.as_micros() as u64,
                 max_sinkhorn_iterations: l.max_sinkhorn_iterations as u32,
+                max_references: l.max_references as u32,
             }),
             metadata: info.metadata.clone().into_iter().collect(),
             default_threshold: self.model.default_options().threshold,
@@ -342,6 +417,29 @@ impl Matcher for MatcherService {
             deadline,
         ));
         Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn match_one_to_many(
+        &self,
+        request: Request<proto::OneToManyRequest>,
+    ) -> Result<Response<proto::OneToManyResponse>, Status> {
+        let (arrival, deadline) = arrival_and_deadline(&request);
+        let req = request.into_inner();
+        let span = tracing::info_span!(
+            "request",
+            rpc = "MatchOneToMany",
+            id = %req.id,
+            references = req.references.len()
+        );
+        let shared = &self.shared;
+        async move {
+            let mut guard = InFlight::new(shared, arrival);
+            let res = shared.run_one_to_many(req, deadline).await;
+            guard.answer(res.as_ref().map_or_else(|e| e.code(), |_| Code::Ok));
+            res.map(Response::new).map_err(|e| e.to_status())
+        }
+        .instrument(span)
+        .await
     }
 
     async fn get_model_info(

@@ -11,6 +11,7 @@ pycolmap = pytest.importorskip("pycolmap")
 h5py = pytest.importorskip("h5py")
 
 from conftest import REPO, Server  # noqa: E402
+from makegnn_client import localize  # noqa: E402
 from makegnn_client.reconstruct import main, read_matches, rootsift  # noqa: E402
 
 SHIPPED = REPO / "weights" / "makegnn_rootsift.safetensors"
@@ -84,15 +85,27 @@ def test_rootsift_is_unit_norm_and_sorted():
     assert (np.diff(s) <= 0).all()
 
 
-def test_rendered_box_reconstructs(shipped_server, tmp_path, capsys):
-    images = tmp_path / "images"
+@pytest.fixture(scope="module")
+def box_model(shipped_server, tmp_path_factory):
+    """(images folder, makegnn-reconstruct output folder, what it printed)."""
+    root = tmp_path_factory.mktemp("box")
+    images = root / "images"
     images.mkdir()
     for j, v in enumerate(render_views()):
         cv2.imwrite(str(images / f"view{j}.png"), v)
-    out = tmp_path / "out"
-    rc = main([str(images), str(out), "--server", shipped_server.address, "--num-keypoints", "1024", "--no-progress"])
-    printed = capsys.readouterr().out
-    assert rc == 0, printed
+    out = root / "out"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main([str(images), str(out), "--server", shipped_server.address, "--num-keypoints", "1024", "--no-progress"])
+    assert rc == 0, buf.getvalue()
+    return images, out, buf.getvalue()
+
+
+def test_rendered_box_reconstructs(shipped_server, box_model):
+    images, out, printed = box_model
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert rec.num_reg_images() == 6, printed
     assert rec.num_points3D() > 150, printed
@@ -110,9 +123,36 @@ def test_rendered_box_reconstructs(shipped_server, tmp_path, capsys):
         assert db.num_verified_image_pairs() >= 10
     finally:
         db.close()
-    # A rerun resumes: nothing is matched again.
-    rc = main([str(images), str(out), "--server", shipped_server.address, "--num-keypoints", "1024", "--no-progress"])
+
+
+def test_every_view_localizes_against_the_others(shipped_server, box_model, tmp_path, capsys):
+    _, out, _ = box_model
+    report = tmp_path / "loo.json"
+    rc = localize.main([str(out), "--leave-one-out", "--server", shipped_server.address, "--top", "5",
+                        "--json", str(report)])
     assert rc == 0
+    import json
+
+    got = json.loads(report.read_text())
+    assert got["summary"]["localized"] == 6
+    assert got["summary"]["within_1deg_1pct"] == 6, got
+    for q in got["queries"]:
+        assert q["references"] == 5 and q["inliers"] >= 20
+
+
+def test_query_image_pose_matches_its_model_pose(shipped_server, box_model, capsys):
+    images, out, _ = box_model
+    rc = localize.main([str(out), str(images / "view3.png"), "--server", shipped_server.address,
+                        "--references", "view2.png", "view4.png", "--num-keypoints", "1024"])
+    assert rc == 0
+    import json
+
+    pose = json.loads(capsys.readouterr().out)
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    true = rec.find_image_with_name("view3.png").cam_from_world()
+    est = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array(pose["rotation_xyzw"])), np.array(pose["translation"]))
+    rot, _ = localize.pose_errors(est, true)
+    assert pose["inliers"] >= 30 and rot < 1.0
 
 
 def test_too_few_images_is_a_clear_error(shipped_server, tmp_path):

@@ -495,6 +495,43 @@ class Client:
                     raise _error(code, details + f" (no time left for a retry within {timeout}s)", id, attempt) from None
                 time.sleep(pause)
 
+    # -- one query, many references
+
+    def match_one_to_many(
+        self,
+        query: Any,
+        references: Sequence[Any],
+        *,
+        id: str = "",
+        timeout: Any = "default",
+        f16: Optional[bool] = None,
+        **options: Any,
+    ) -> List[MatchResult]:
+        """Match one query image against K references in one call (MatchOneToMany): the query is
+        sent once and the K pairs are admitted and queued together. `query` and each reference
+        are (kpts, desc, size) or (kpts, desc, size, keypoint_scores) tuples, or `pb.Image`.
+        Returns K MatchResults in reference order (query = image0, reference = image1).
+        Options as in `match`. Retried as a whole on RESOURCE_EXHAUSTED / UNAVAILABLE."""
+        use_f16 = self.f16 if f16 is None else f16
+
+        def image(x: Any, which: str) -> "pb.Image":
+            if isinstance(x, pb.Image):
+                return x
+            if len(x) not in (3, 4):
+                raise ValueError(f"{which}: expected (kpts, desc, size[, keypoint_scores]) or a pb.Image")
+            return encode_image(x[0], x[1], x[2], x[3] if len(x) == 4 else None, use_f16, which)
+
+        req = pb.OneToManyRequest(
+            id=id,
+            query=image(query, "query"),
+            references=[image(r, f"references[{k}]") for k, r in enumerate(references)],
+            options=encode_options(options),
+        )
+        resp, attempts = self._call(
+            self._stub.MatchOneToMany, req, self.timeout if timeout == "default" else timeout, id
+        )
+        return [MatchResult.from_proto(r, attempts) for r in resp.results]
+
     # -- many pairs
 
     def match_many(

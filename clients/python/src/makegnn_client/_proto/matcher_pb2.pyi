@@ -109,12 +109,32 @@ class MatchStreamResponse(_message.Message):
     error: Error
     def __init__(self, id: _Optional[str] = ..., response: _Optional[_Union[MatchResponse, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
 
+class OneToManyRequest(_message.Message):
+    __slots__ = ("id", "query", "references", "options")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    QUERY_FIELD_NUMBER: _ClassVar[int]
+    REFERENCES_FIELD_NUMBER: _ClassVar[int]
+    OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    query: Image
+    references: _containers.RepeatedCompositeFieldContainer[Image]
+    options: MatchOptions
+    def __init__(self, id: _Optional[str] = ..., query: _Optional[_Union[Image, _Mapping]] = ..., references: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., options: _Optional[_Union[MatchOptions, _Mapping]] = ...) -> None: ...
+
+class OneToManyResponse(_message.Message):
+    __slots__ = ("id", "results")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    RESULTS_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    results: _containers.RepeatedCompositeFieldContainer[MatchResponse]
+    def __init__(self, id: _Optional[str] = ..., results: _Optional[_Iterable[_Union[MatchResponse, _Mapping]]] = ...) -> None: ...
+
 class GetModelInfoRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_keypoints_per_image", "max_batch_pairs", "max_batch_cost", "max_queued_keypoints", "max_queued_requests", "max_message_bytes", "workers", "threads_per_worker", "stream_window", "max_queue_delay_us", "max_sinkhorn_iterations")
+    __slots__ = ("max_keypoints_per_image", "max_batch_pairs", "max_batch_cost", "max_queued_keypoints", "max_queued_requests", "max_message_bytes", "workers", "threads_per_worker", "stream_window", "max_queue_delay_us", "max_sinkhorn_iterations", "max_references")
     MAX_KEYPOINTS_PER_IMAGE_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_PAIRS_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_COST_FIELD_NUMBER: _ClassVar[int]
@@ -126,6 +146,7 @@ class ServerLimits(_message.Message):
     STREAM_WINDOW_FIELD_NUMBER: _ClassVar[int]
     MAX_QUEUE_DELAY_US_FIELD_NUMBER: _ClassVar[int]
     MAX_SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    MAX_REFERENCES_FIELD_NUMBER: _ClassVar[int]
     max_keypoints_per_image: int
     max_batch_pairs: int
     max_batch_cost: int
@@ -137,7 +158,8 @@ class ServerLimits(_message.Message):
     stream_window: int
     max_queue_delay_us: int
     max_sinkhorn_iterations: int
-    def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ...) -> None: ...
+    max_references: int
+    def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ..., max_references: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
     __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold")

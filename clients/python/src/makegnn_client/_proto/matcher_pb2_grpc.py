@@ -24,6 +24,11 @@ class MatcherStub(object):
                 request_serializer=makegnn_dot_v1_dot_matcher__pb2.MatchRequest.SerializeToString,
                 response_deserializer=makegnn_dot_v1_dot_matcher__pb2.MatchStreamResponse.FromString,
                 )
+        self.MatchOneToMany = channel.unary_unary(
+                '/makegnn.v1.Matcher/MatchOneToMany',
+                request_serializer=makegnn_dot_v1_dot_matcher__pb2.OneToManyRequest.SerializeToString,
+                response_deserializer=makegnn_dot_v1_dot_matcher__pb2.OneToManyResponse.FromString,
+                )
         self.GetModelInfo = channel.unary_unary(
                 '/makegnn.v1.Matcher/GetModelInfo',
                 request_serializer=makegnn_dot_v1_dot_matcher__pb2.GetModelInfoRequest.SerializeToString,
@@ -51,6 +56,17 @@ class MatcherServicer(object):
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def MatchOneToMany(self, request, context):
+        """Match one query image against K reference images (a localization backend's retrieval
+        shortlist). The query travels and is decoded once; the K pairs are admitted together (all
+        or none: RESOURCE_EXHAUSTED leaves nothing queued) and queued at once, so idle workers take
+        them in parallel and batches fill; results come back in reference order. Invalid input
+        anywhere fails the whole call with INVALID_ARGUMENT naming `query` or `references[k]`.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetModelInfo(self, request, context):
         """The loaded model and the server's limits.
         """
@@ -70,6 +86,11 @@ def add_MatcherServicer_to_server(servicer, server):
                     servicer.MatchStream,
                     request_deserializer=makegnn_dot_v1_dot_matcher__pb2.MatchRequest.FromString,
                     response_serializer=makegnn_dot_v1_dot_matcher__pb2.MatchStreamResponse.SerializeToString,
+            ),
+            'MatchOneToMany': grpc.unary_unary_rpc_method_handler(
+                    servicer.MatchOneToMany,
+                    request_deserializer=makegnn_dot_v1_dot_matcher__pb2.OneToManyRequest.FromString,
+                    response_serializer=makegnn_dot_v1_dot_matcher__pb2.OneToManyResponse.SerializeToString,
             ),
             'GetModelInfo': grpc.unary_unary_rpc_method_handler(
                     servicer.GetModelInfo,
@@ -117,6 +138,23 @@ class Matcher(object):
         return grpc.experimental.stream_stream(request_iterator, target, '/makegnn.v1.Matcher/MatchStream',
             makegnn_dot_v1_dot_matcher__pb2.MatchRequest.SerializeToString,
             makegnn_dot_v1_dot_matcher__pb2.MatchStreamResponse.FromString,
+            options, channel_credentials,
+            insecure, call_credentials, compression, wait_for_ready, timeout, metadata)
+
+    @staticmethod
+    def MatchOneToMany(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(request, target, '/makegnn.v1.Matcher/MatchOneToMany',
+            makegnn_dot_v1_dot_matcher__pb2.OneToManyRequest.SerializeToString,
+            makegnn_dot_v1_dot_matcher__pb2.OneToManyResponse.FromString,
             options, channel_credentials,
             insecure, call_credentials, compression, wait_for_ready, timeout, metadata)
 
