@@ -1,7 +1,9 @@
 # SHARDS pods, each matching every SHARDS-th pair of /data/pairs.txt (makegnn-match-pairs
-# --shard INDEX/SHARDS) into /data/matches/part-INDEX.h5. The workers stream to every ready
-# matcher pod (the headless Service resolves to each pod's IP), so keep SHARDS x the stream
-# window near the matchers' total queue capacity; raise the matcher replicas to go faster.
+# --shard INDEX/SHARDS) into /data/matches/part-INDEX.h5. Every worker streams to every ready
+# matcher pod (the headless Service resolves to each pod's IP) with --window pairs in flight
+# per pod: SHARDS x window = 4 x 16 = 64 is one matcher's queue (max_queued_requests), so the
+# matchers stay busy without a storm of RESOURCE_EXHAUSTED retries. Raise the matcher replicas
+# to go faster; change SHARDS and --window together.
 # A shard that fails is retried on its own (backoffLimitPerIndex) and resumes from its file.
 apiVersion: batch/v1
 kind: Job
@@ -52,6 +54,7 @@ spec:
             - --matches=/data/matches/part-$(SHARD_INDEX).h5
             - --shard=$(SHARD_INDEX)/$(SHARDS)
             - --server=makegnn:50051
+            - --window=16
             - --f16
           resources:
             requests:
