@@ -1,8 +1,12 @@
-//! Compiles proto/makegnn/v1/matcher.proto with the vendored protoc (no system protoc needed).
+//! Compiles proto/makegnn/v1/matcher.proto with the vendored protoc (no system protoc needed),
+//! for the `server` feature; the engine alone needs nothing built.
 
-use std::path::PathBuf;
+#[cfg(not(feature = "server"))]
+fn main() {}
 
+#[cfg(feature = "server")]
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    use std::path::PathBuf;
     let protoc = protoc_bin_vendored::protoc_bin_path()?;
     // Build scripts run single-threaded, so setting the variable here is sound.
     std::env::set_var("PROTOC", protoc);

@@ -2,6 +2,7 @@
 //! back at once. Real servers (in process on 127.0.0.1:0, and the binary) with the tiny fixture
 //! model, real tonic clients, pairs of 4096 keypoints with a 10000-iteration Sinkhorn budget and
 //! no early stop: minutes of work each if they ran to the end.
+#![cfg(feature = "server")]
 
 mod common;
 #[path = "common/server.rs"]

@@ -1,6 +1,7 @@
 //! Fault isolation and storms against a real server on 127.0.0.1:0: an injected engine panic fails
 //! only its own request; clients that vanish mid-request, raw TCP garbage and overload lose no
 //! request that was accepted, and the server keeps serving and drains to zero.
+#![cfg(feature = "server")]
 
 mod common;
 #[path = "common/server.rs"]

@@ -14,6 +14,7 @@
 //!   a time-bounded campaign (CI runs it); an input that fails is written to
 //!   `target/fuzz-failures/` before the test fails: add it to the corpus once fixed.
 //! - `MAKEGNN_WRITE_CORPUS=1 cargo test --test fuzz write_seed_corpus`: rewrites the seeds.
+#![cfg(feature = "server")]
 
 mod common;
 

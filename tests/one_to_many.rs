@@ -1,6 +1,7 @@
 //! MatchOneToMany end to end (real server on 127.0.0.1:0, tiny fixture model, real tonic
 //! client): K results equal to K single Match calls and to the engine bit for bit, in reference
 //! order; invalid input named; admission all or none.
+#![cfg(feature = "server")]
 
 mod common;
 #[path = "common/server.rs"]

@@ -1,6 +1,7 @@
 //! Transport security end to end: TLS, mutual TLS and the bearer-token interceptor on a real
 //! server on 127.0.0.1:0, with certificates made fresh for each run (rcgen) and real tonic
 //! clients.
+#![cfg(feature = "server")]
 
 mod common;
 #[path = "common/server.rs"]

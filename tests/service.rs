@@ -2,6 +2,7 @@
 //! tonic clients. Tests that need requests to sit in the queue use a long `max_queue_delay` with
 //! a `max_batch_pairs` above what they send (the queue then holds them until the batch fills or
 //! a drain flushes it), so nothing depends on timing.
+#![cfg(feature = "server")]
 
 mod common;
 #[path = "common/server.rs"]

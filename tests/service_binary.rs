@@ -1,5 +1,6 @@
 //! The `makegnn` binary: `serve` answers, drains and exits 0 on SIGTERM; bad weights refuse to
 //! start with a clear message; `info` prints the config.
+#![cfg(feature = "server")]
 
 mod common;
 
