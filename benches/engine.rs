@@ -16,7 +16,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
-use makegnn::engine::weights::random_weights;
+use makegnn::engine::random_weights;
 use makegnn::engine::{
     ImageInput, MatchOptions, Model, ModelConfig, Never, SinkhornKind, Workspace,
 };

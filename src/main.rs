@@ -2,7 +2,7 @@
 
 use clap::{Args, Parser, Subcommand};
 use makegnn::engine::Model;
-use makegnn::service::{self, Limits, Secret, ServeConfig, TlsFiles};
+use makegnn::service::{self, parse_duration, Limits, Secret, ServeConfig, TlsFiles};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -25,26 +25,6 @@ enum Cmd {
         /// The safetensors weights file.
         weights: PathBuf,
     },
-}
-
-/// Parse "250us", "20ms", "1.5s", "2m" or a bare number of milliseconds.
-fn parse_duration(s: &str) -> Result<Duration, String> {
-    let s = s.trim();
-    let split = s
-        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
-        .unwrap_or(s.len());
-    let (num, unit) = s.split_at(split);
-    let v: f64 = num
-        .parse()
-        .map_err(|_| format!("`{s}` is not a duration (e.g. 500us, 20ms, 1.5s, 2m)"))?;
-    let secs = match unit.trim() {
-        "us" | "µs" => v * 1e-6,
-        "" | "ms" => v * 1e-3,
-        "s" => v,
-        "m" | "min" => v * 60.0,
-        u => return Err(format!("unknown unit `{u}` in `{s}` (use us, ms, s or m)")),
-    };
-    Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
 }
 
 /// The metrics address, or none (disabled).
@@ -179,11 +159,7 @@ fn security(a: &ServeArgs) -> Result<(Option<TlsFiles>, Option<Secret>), String>
         ),
     };
     if let Some(t) = &token {
-        if t.is_empty() || t.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
-            return Err(format!(
-                "{source}: the auth token must be non-empty printable ASCII without spaces"
-            ));
-        }
+        service::check_token(t).map_err(|e| format!("{source}: {e}"))?;
     }
     Ok((tls, token.map(Secret)))
 }
@@ -374,12 +350,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn durations() {
-        assert_eq!(parse_duration("20ms"), Ok(Duration::from_millis(20)));
-        assert_eq!(parse_duration("1.5s"), Ok(Duration::from_millis(1500)));
-        assert_eq!(parse_duration("250us"), Ok(Duration::from_micros(250)));
-        assert_eq!(parse_duration("7"), Ok(Duration::from_millis(7)));
-        assert!(parse_duration("fast").is_err());
+    fn metrics_addr_off() {
         assert_eq!(parse_metrics_addr("off"), Ok(MetricsAddr(None)));
     }
 

@@ -21,7 +21,7 @@ mod common;
 use common::{load_model, Cases};
 use makegnn::client::{image_f16, image_f32, proto};
 use makegnn::engine::{MatchOutput, Model, Workspace};
-use makegnn::service::decode::decode_request;
+use makegnn::service::decode_request;
 use makegnn::service::Limits;
 use proptest::prelude::*;
 use prost::Message;

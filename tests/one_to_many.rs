@@ -66,7 +66,7 @@ async fn results_equal_single_matches_in_reference_order() {
             id: "loc".into(),
             query: Some(image(&query)),
             references: refs.iter().map(image).collect(),
-            options: Some(popts.clone()),
+            options: Some(popts),
         })
         .await
         .expect("one-to-many answers");
@@ -89,7 +89,7 @@ async fn results_equal_single_matches_in_reference_order() {
                 id: format!("single/{k}"),
                 image0: Some(image(&query)),
                 image1: Some(image(reference)),
-                options: Some(popts.clone()),
+                options: Some(popts),
             })
             .await
             .expect("single match");

@@ -403,7 +403,7 @@ fn engine_cmd(a: EngineArgs) -> Result<(), String> {
     let dim = model.config().descriptor_dim;
     let (set, features) = a.pairs.load(dim)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let t = makegnn::service::config::resolve_threads(cores, a.workers, a.threads_per_worker);
+    let t = makegnn::service::resolve_threads(cores, a.workers, a.threads_per_worker);
     if let Some(why) = t.clamped {
         eprintln!(
             "warning: {why}; using {} x {}",

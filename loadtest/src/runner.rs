@@ -35,29 +35,8 @@ pub trait Target: Send + Sync + 'static {
     fn call(&self, pair: usize, id: String) -> CallFuture;
 }
 
-/// Name of a tonic code as in google.rpc.Code (`RESOURCE_EXHAUSTED`).
-pub fn code_name(c: tonic::Code) -> &'static str {
-    use tonic::Code::*;
-    match c {
-        Ok => "OK",
-        Cancelled => "CANCELLED",
-        Unknown => "UNKNOWN",
-        InvalidArgument => "INVALID_ARGUMENT",
-        DeadlineExceeded => "DEADLINE_EXCEEDED",
-        NotFound => "NOT_FOUND",
-        AlreadyExists => "ALREADY_EXISTS",
-        PermissionDenied => "PERMISSION_DENIED",
-        ResourceExhausted => "RESOURCE_EXHAUSTED",
-        FailedPrecondition => "FAILED_PRECONDITION",
-        Aborted => "ABORTED",
-        OutOfRange => "OUT_OF_RANGE",
-        Unimplemented => "UNIMPLEMENTED",
-        Internal => "INTERNAL",
-        Unavailable => "UNAVAILABLE",
-        DataLoss => "DATA_LOSS",
-        Unauthenticated => "UNAUTHENTICATED",
-    }
-}
+/// Name of a tonic code as in google.rpc.Code (`RESOURCE_EXHAUSTED`): the server's own naming.
+pub use makegnn::service::code_name;
 
 /// Recorded when the open loop's bound on outstanding requests was reached at a due time: the
 /// request was not sent (counted as an error, never silently skipped).

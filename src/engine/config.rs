@@ -43,10 +43,6 @@ impl ModelConfig {
         }
     }
 
-    pub fn head_dim(&self) -> usize {
-        self.descriptor_dim / self.heads
-    }
-
     pub fn is_superglue(&self) -> bool {
         self.bcas_layers == 0
     }

@@ -11,25 +11,25 @@
 // Index loops are the clearest form for the numerical kernels here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-pub mod attention;
-pub mod bcas;
-pub mod config;
-pub mod encoder;
-pub mod error;
-pub mod ica;
-pub mod interrupt;
-pub mod linalg;
-pub mod matching;
-pub mod mkaca;
-pub mod nn;
-pub mod simd;
-pub mod weights;
+pub(crate) mod attention;
+pub(crate) mod bcas;
+pub(crate) mod config;
+pub(crate) mod encoder;
+pub(crate) mod error;
+pub(crate) mod ica;
+pub(crate) mod interrupt;
+pub(crate) mod linalg;
+pub(crate) mod matching;
+pub(crate) mod mkaca;
+pub(crate) mod nn;
+pub(crate) mod simd;
+pub(crate) mod weights;
 
 pub use config::{num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO};
 pub use error::{EngineError, WeightsError};
 pub use interrupt::{Interrupt, Never};
 pub use matching::SinkhornKind;
-pub use weights::ModelInfo;
+pub use weights::{random_weights, ModelInfo};
 
 use attention::{grow, AttnBufs};
 use bcas::{PredBufs, Predictor, SampleBufs};

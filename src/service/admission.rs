@@ -102,11 +102,13 @@ impl Admission {
     }
 
     /// Requests currently holding a permit.
+    #[cfg(test)]
     pub fn queued_requests(&self) -> usize {
         self.requests.load(Ordering::Acquire)
     }
 
     /// Keypoints currently holding a permit.
+    #[cfg(test)]
     pub fn queued_keypoints(&self) -> usize {
         self.cost.load(Ordering::Acquire)
     }

@@ -9,6 +9,15 @@ use std::sync::Arc;
 use tonic::service::Interceptor;
 use tonic::{Request, Status};
 
+/// What a bearer token may be: non-empty printable ASCII without spaces (so it fits an HTTP/2
+/// header value as sent). The one check, for the CLI and the server alike.
+pub fn check_token(token: &str) -> Result<(), String> {
+    if token.is_empty() || token.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
+        return Err("the auth token must be non-empty printable ASCII without spaces".into());
+    }
+    Ok(())
+}
+
 /// The interceptor; with no token configured it lets every call through.
 #[derive(Clone)]
 pub struct BearerAuth {

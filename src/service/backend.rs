@@ -4,11 +4,13 @@
 //! queue, workers and transport without touching them.
 
 use crate::engine::{
-    EngineError, ImageInput, Interrupt, MatchOptions, MatchOutput, Model, Workspace,
+    EngineError, ImageInput, Interrupt, MatchOptions, MatchOutput, Model, SinkhornKind, Workspace,
 };
 
 /// One pair forward, called on a worker thread inside that worker's rayon pool. It returns
-/// [`EngineError::Interrupted`] soon after `stop` fires.
+/// [`EngineError::Interrupted`] soon after `stop` fires. The inputs are a
+/// [`DecodedRequest`](super::decode::DecodedRequest)'s, which only `decode` constructs, after
+/// checking them against the model: a request is validated once, there.
 pub trait Backend: Send + Sync + 'static {
     fn forward(
         &self,
@@ -29,6 +31,7 @@ impl Backend for Model {
         opts: &MatchOptions,
         stop: &dyn Interrupt,
     ) -> Result<MatchOutput, EngineError> {
-        Model::forward_interruptible(self, ws, a, b, opts, stop)
+        // Validated when decoded (see the trait); the engine's checked entry is for library users.
+        self.forward_unchecked(ws, a, b, opts, SinkhornKind::Scaling, stop)
     }
 }

@@ -40,14 +40,14 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_keypoints_per_image: 8192,
-            // About 2 s of work for 1k x 1k pairs on 2 cores (about 7 pairs/s): overload is
-            // refused quickly instead of building a queue of many seconds.
+            // A few seconds of work on a small machine: overload is refused quickly instead of
+            // building a queue whose wait outlives the clients' deadlines.
             max_queued_keypoints: 32_768,
             max_queued_requests: 64,
             // The engine computes every pair on its own (outputs do not depend on the batch), so
             // a batch is only a unit of dispatch: a large one makes its last pair wait behind the
-            // others while another worker may take newer requests. Measured at 150% of peak
-            // (1k keypoints, 2 workers): p99 3.06 s with 8, 2.49 s with 2, throughput no lower.
+            // others while another worker may take newer requests (the measurement is in
+            // docs/architecture.md).
             max_batch_pairs: 2,
             max_batch_cost: 16_384,
             max_queue_delay: Duration::ZERO,
@@ -183,6 +183,29 @@ pub fn resolve_threads(cores: usize, workers: Option<usize>, tpw: Option<usize>)
     }
 }
 
+/// Parse a duration with its unit: "250us", "20ms", "1.5s", "2m". A bare number is refused
+/// (milliseconds or seconds would both be a guess), except "0".
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let s = s.trim();
+    let split = s
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(s.len());
+    let (num, unit) = s.split_at(split);
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration (e.g. 500us, 20ms, 1.5s, 2m)"))?;
+    let secs = match unit.trim() {
+        "" if v == 0.0 => 0.0,
+        "" => return Err(format!("`{s}` needs a unit: us, ms, s or m")),
+        "us" | "µs" => v * 1e-6,
+        "ms" => v * 1e-3,
+        "s" => v,
+        "m" | "min" => v * 60.0,
+        u => return Err(format!("unknown unit `{u}` in `{s}` (use us, ms, s or m)")),
+    };
+    Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
+}
+
 /// Check the limits for consistency; the message names the offending setting.
 pub fn check_limits(l: &Limits) -> Result<(), String> {
     let positive = [
@@ -225,6 +248,18 @@ pub fn check_limits(l: &Limits) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn durations_need_a_unit() {
+        assert_eq!(parse_duration("20ms"), Ok(Duration::from_millis(20)));
+        assert_eq!(parse_duration("1.5s"), Ok(Duration::from_millis(1500)));
+        assert_eq!(parse_duration("250us"), Ok(Duration::from_micros(250)));
+        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
+        assert_eq!(parse_duration("0"), Ok(Duration::ZERO));
+        assert!(parse_duration("7").unwrap_err().contains("unit"));
+        assert!(parse_duration("fast").is_err());
+        assert!(parse_duration("3h").is_err());
+    }
 
     #[test]
     fn threads_never_oversubscribe() {

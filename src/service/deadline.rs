@@ -68,8 +68,9 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
 
 /// The instant by which the service answers DEADLINE_EXCEEDED: the client's deadline less a
 /// margin (a tenth of the timeout, at most 25 ms), so the answer beats tonic's own timer (which
-/// answers CANCELLED "Timeout expired"). 5 ms was lost to scheduling delays on a saturated
-/// 2-core machine; 25 ms costs a request at most 25 ms of its budget.
+/// answers CANCELLED "Timeout expired"). The margin must cover the scheduling delay of a
+/// saturated machine between the timer firing and the answer being written; capping it keeps
+/// its cost to a long deadline small.
 pub fn effective_deadline(arrival: Instant, meta: &MetadataMap) -> Option<Instant> {
     let timeout = parse_grpc_timeout(meta.get("grpc-timeout")?.to_str().ok()?)?;
     let margin = (timeout / 10).min(Duration::from_millis(25));

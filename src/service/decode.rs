@@ -179,9 +179,7 @@ fn decode_image(
                     ),
                 ));
             }
-            b.chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
+            crate::engine::weights::f32_from_le(&b)
         }
         Some(Descriptors::F16Le(b)) => {
             if b.len() != n * dim * 2 {
@@ -194,9 +192,7 @@ fn decode_image(
                     ),
                 ));
             }
-            b.chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect()
+            crate::engine::weights::f32_from_f16_le(&b)
         }
     };
     let scores = if img.scores.is_empty() {

@@ -64,9 +64,6 @@ pub enum ServiceError {
     /// The server is shutting down and admits nothing new.
     #[error("server is shutting down")]
     Draining,
-    /// The client went away; nobody reads this answer.
-    #[error("request cancelled by the client")]
-    Cancelled,
     /// A bug or a worker fault; the message is safe to show.
     #[error("internal error: {0}")]
     Internal(String),
@@ -87,7 +84,6 @@ impl ServiceError {
             ServiceError::Overloaded { .. } => Code::ResourceExhausted,
             ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
             ServiceError::NotReady | ServiceError::Draining => Code::Unavailable,
-            ServiceError::Cancelled => Code::Cancelled,
             ServiceError::Internal(_) => Code::Internal,
         }
     }
@@ -119,6 +115,30 @@ impl From<EngineError> for ServiceError {
     }
 }
 
+/// Name of a gRPC code as in google.rpc.Code (`RESOURCE_EXHAUSTED`), for metrics labels, logs
+/// and the load generator's reports.
+pub fn code_name(c: Code) -> &'static str {
+    match c {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -146,7 +166,6 @@ mod tests {
             ),
             (ServiceError::NotReady, Code::Unavailable),
             (ServiceError::Draining, Code::Unavailable),
-            (ServiceError::Cancelled, Code::Cancelled),
             (ServiceError::Internal("x".into()), Code::Internal),
         ];
         for (e, code) in cases {

@@ -49,20 +49,6 @@ const CODES: [Code; 9] = [
     Code::Unknown,
 ];
 
-fn code_name(c: Code) -> &'static str {
-    match c {
-        Code::Ok => "OK",
-        Code::Cancelled => "CANCELLED",
-        Code::InvalidArgument => "INVALID_ARGUMENT",
-        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
-        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
-        Code::Internal => "INTERNAL",
-        Code::Unavailable => "UNAVAILABLE",
-        Code::OutOfRange => "OUT_OF_RANGE",
-        _ => "UNKNOWN",
-    }
-}
-
 /// Counters for tests and shutdown logs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct StatsSnapshot {
@@ -103,7 +89,6 @@ struct Mirror {
 }
 
 pub struct Metrics {
-    recorder: metrics_exporter_prometheus::PrometheusRecorder,
     handle: PrometheusHandle,
     request_duration: Histogram,
     queue_duration: Histogram,
@@ -230,8 +215,10 @@ impl Metrics {
         let requests = CODES
             .iter()
             .map(|&code| {
-                let c =
-                    recorder.register_counter(&labeled(REQUESTS, "code", code_name(code)), &META);
+                let c = recorder.register_counter(
+                    &labeled(REQUESTS, "code", super::error::code_name(code)),
+                    &META,
+                );
                 c.absolute(0);
                 (code, c)
             })
@@ -267,7 +254,6 @@ impl Metrics {
             pairs,
             worker_panics,
             auth_failures,
-            recorder,
             handle,
             mirror: Mirror::default(),
         }
@@ -298,10 +284,6 @@ impl Metrics {
             worker_panics: g(&m.worker_panics),
             auth_failures: g(&m.auth_failures),
         }
-    }
-
-    pub fn recorder(&self) -> &metrics_exporter_prometheus::PrometheusRecorder {
-        &self.recorder
     }
 
     pub fn on_rejected(&self, reason: RejectReason) {

@@ -6,18 +6,18 @@
 //! [`queue`] (queue + batch) -> [`worker`] (OS thread + rayon pool) -> engine -> oneshot ->
 //! [`grpc`] (response). Errors: [`error::ServiceError`], mapped once to a gRPC status.
 
-pub mod admission;
-pub mod auth;
-pub mod backend;
-pub mod config;
-pub mod deadline;
-pub mod decode;
-pub mod error;
-pub mod grpc;
-pub mod metrics;
-pub mod queue;
-pub mod server;
-pub mod worker;
+pub(crate) mod admission;
+pub(crate) mod auth;
+pub(crate) mod backend;
+pub(crate) mod config;
+pub(crate) mod deadline;
+pub(crate) mod decode;
+pub(crate) mod error;
+pub(crate) mod grpc;
+pub(crate) mod metrics;
+pub(crate) mod queue;
+pub(crate) mod server;
+pub(crate) mod worker;
 
 /// Generated protobuf types and gRPC stubs of `makegnn.v1`.
 pub mod proto {
@@ -29,9 +29,11 @@ pub mod proto {
         tonic::include_file_descriptor_set!("makegnn_v1_descriptor");
 }
 
+pub use auth::check_token;
 pub use backend::Backend;
-pub use config::{Limits, Secret, ServeConfig, TlsFiles};
-pub use error::ServiceError;
+pub use config::{parse_duration, resolve_threads, Limits, Secret, ServeConfig, Threads, TlsFiles};
+pub use decode::{decode_request, DecodedRequest, OwnedImage};
+pub use error::{code_name, ServiceError};
 pub use metrics::StatsSnapshot;
 pub use server::{
     start, start_with_backend, RunningServer, ShutdownReport, StartError, SERVICE_NAME,

@@ -196,15 +196,6 @@ impl Queue {
         self.aborted.load(Ordering::Acquire)
     }
 
-    /// Requests waiting in the queue.
-    pub fn len(&self) -> usize {
-        self.lock().jobs.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// Drop cancelled jobs and answer expired ones, anywhere in the queue.
     fn purge(&self, st: &mut State, now: Instant) {
         if !st.jobs.iter().any(|j| j.cancelled() || j.expired(now)) {

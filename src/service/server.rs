@@ -174,11 +174,7 @@ pub async fn start_with_backend(
         None => None,
     };
     if let Some(t) = &cfg.auth_token {
-        if t.0.is_empty() || t.0.bytes().any(|b| !(0x21..=0x7e).contains(&b)) {
-            return Err(StartError::Config(
-                "the auth token must be non-empty printable ASCII without spaces".into(),
-            ));
-        }
+        super::auth::check_token(&t.0).map_err(StartError::Config)?;
     }
 
     // Listeners first, so a bad address fails before any thread starts.
@@ -355,11 +351,6 @@ impl RunningServer {
 
     pub fn stats(&self) -> StatsSnapshot {
         self.shared.metrics.snapshot()
-    }
-
-    /// The Prometheus text of this server's metrics.
-    pub fn render_metrics(&self) -> String {
-        self.shared.metrics.render()
     }
 
     /// Wait until the warm-up has finished (SERVING) or failed.
