@@ -16,7 +16,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
-use makegnn::engine::random_weights;
+use makegnn::engine::{random_weights, Rng};
 use makegnn::engine::{
     ImageInput, MatchOptions, Model, ModelConfig, Never, SinkhornKind, Workspace,
 };
@@ -60,55 +60,45 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
 /// A synthetic pair: B sees a shifted, noisy copy of 70% of A's keypoints.
 fn pair(n: usize, dim: usize, seed: u64) -> [(Vec<f32>, Vec<f32>, Vec<f32>); 2] {
-    let mut r = Rng(seed * 2654435761 + 17);
+    let mut r = Rng::new(seed);
     let kp0: Vec<f32> = (0..n)
-        .flat_map(|_| [r.next() * 639.0, r.next() * 479.0])
+        .flat_map(|_| [r.next_f32() * 639.0, r.next_f32() * 479.0])
         .collect();
-    let d0: Vec<f32> = (0..n * dim).map(|_| r.next()).collect();
+    let d0: Vec<f32> = (0..n * dim).map(|_| r.next_f32()).collect();
     let mut kp1 = kp0.clone();
     let mut d1 = d0.clone();
     for i in 0..n {
         if i % 10 < 7 {
-            kp1[2 * i] = (kp1[2 * i] + 5.0 + r.next()).min(639.0);
-            kp1[2 * i + 1] = (kp1[2 * i + 1] - 3.0 + r.next()).max(0.0);
+            kp1[2 * i] = (kp1[2 * i] + 5.0 + r.next_f32()).min(639.0);
+            kp1[2 * i + 1] = (kp1[2 * i + 1] - 3.0 + r.next_f32()).max(0.0);
             for v in &mut d1[i * dim..(i + 1) * dim] {
-                *v += 0.2 * r.next();
+                *v += 0.2 * r.next_f32();
             }
         } else {
-            kp1[2 * i] = r.next() * 639.0;
-            kp1[2 * i + 1] = r.next() * 479.0;
+            kp1[2 * i] = r.next_f32() * 639.0;
+            kp1[2 * i + 1] = r.next_f32() * 479.0;
             for v in &mut d1[i * dim..(i + 1) * dim] {
-                *v = r.next();
+                *v = r.next_f32();
             }
         }
     }
-    let s: Vec<f32> = (0..n).map(|_| r.next()).collect();
+    let s: Vec<f32> = (0..n).map(|_| r.next_f32()).collect();
     [(kp0, d0, s.clone()), (kp1, d1, s)]
 }
 
 /// Descriptors of `n` keypoints: RootSIFT-like (sqrt of L1-normalised peaky non-negative
 /// histograms), or signed unit vectors. 70% of image 1's are perturbed copies of image 0's.
 fn descriptors(n: usize, dim: usize, signed: bool, seed: u64) -> [Vec<f32>; 2] {
-    let mut r = Rng(seed * 2654435761 + 29);
+    let mut r = Rng::new(seed.wrapping_add(1 << 32));
     let hist = |r: &mut Rng| -> Vec<f32> {
         (0..dim)
             .map(|_| {
                 if signed {
-                    r.next() - 0.5
+                    r.next_f32() - 0.5
                 } else {
-                    r.next().powi(4)
+                    r.next_f32().powi(4)
                 }
             })
             .collect()
@@ -129,9 +119,9 @@ fn descriptors(n: usize, dim: usize, signed: bool, seed: u64) -> [Vec<f32>; 2] {
             h.iter()
                 .map(|x| {
                     if signed {
-                        x + 0.1 * (r.next() - 0.5)
+                        x + 0.1 * (r.next_f32() - 0.5)
                     } else {
-                        x * (0.7 + 0.6 * r.next())
+                        x * (0.7 + 0.6 * r.next_f32())
                     }
                 })
                 .collect()

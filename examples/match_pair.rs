@@ -11,18 +11,7 @@
 //!     cargo run --release --example match_pair -- http://127.0.0.1:50051 [keypoints]
 
 use makegnn::client::{image_f32, proto, Client};
-
-struct Lcg(u64);
-
-impl Lcg {
-    fn next(&mut self) -> f32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 40) as f32) / ((1u64 << 24) as f32)
-    }
-}
+use makegnn::engine::Rng;
 
 /// A RootSIFT-like descriptor from a non-negative histogram: sqrt of its L1 normalisation.
 fn root(hist: &[f32]) -> Vec<f32> {
@@ -31,8 +20,8 @@ fn root(hist: &[f32]) -> Vec<f32> {
 }
 
 /// A random peaky histogram (most bins small, a few large), like SIFT's gradient histograms.
-fn histogram(rng: &mut Lcg, dim: usize) -> Vec<f32> {
-    (0..dim).map(|_| rng.next().powi(4)).collect()
+fn histogram(rng: &mut Rng, dim: usize) -> Vec<f32> {
+    (0..dim).map(|_| rng.next_f32().powi(4)).collect()
 }
 
 /// NN + ratio test (0.8) of each row of `d0` among the rows of `d1` (unit vectors).
@@ -86,10 +75,10 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
 
     let (w, h) = (640.0f32, 480.0f32);
-    let mut rng = Lcg(42);
+    let mut rng = Rng::new(42);
     let (mut k0, mut hist0) = (Vec::new(), Vec::new());
     for _ in 0..n {
-        k0.extend([rng.next() * (w - 20.0), rng.next() * (h - 20.0)]);
+        k0.extend([rng.next_f32() * (w - 20.0), rng.next_f32() * (h - 20.0)]);
         hist0.push(histogram(&mut rng, dim));
     }
     let d0: Vec<f32> = hist0.iter().flat_map(|hg| root(hg)).collect();
@@ -100,12 +89,12 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         // The same histogram seen again: every bin off by up to 80%, plus clutter.
         let seen: Vec<f32> = hg
             .iter()
-            .map(|x| x * (0.2 + 1.6 * rng.next()) + 0.15 * rng.next().powi(4))
+            .map(|x| x * (0.2 + 1.6 * rng.next_f32()) + 0.15 * rng.next_f32().powi(4))
             .collect();
         d1.extend(root(&seen));
     }
     for _ in 0..extra {
-        k1.extend([rng.next() * w, rng.next() * h]);
+        k1.extend([rng.next_f32() * w, rng.next_f32() * h]);
         d1.extend(root(&histogram(&mut rng, dim)));
     }
     let scores0 = vec![1.0; n];

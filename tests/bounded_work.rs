@@ -18,15 +18,10 @@ use tonic::Code;
 
 const DIM: usize = 32;
 
-/// `n` keypoints on a 640 x 480 image with signed unit descriptors, from a fixed LCG.
+/// `n` keypoints on a 640 x 480 image with signed unit descriptors, from the project's generator.
 fn image(n: usize, seed: u64) -> proto::Image {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-    let mut next = move || {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((s >> 40) as f32) / ((1u64 << 24) as f32)
-    };
+    let mut rng = makegnn::engine::Rng::new(seed);
+    let mut next = move || rng.next_f32();
     let kp: Vec<f32> = (0..n)
         .flat_map(|_| [next() * 640.0, next() * 480.0])
         .collect();

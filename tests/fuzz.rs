@@ -20,7 +20,7 @@ mod common;
 
 use common::{load_model, Cases};
 use makegnn::client::{image_f16, image_f32, proto};
-use makegnn::engine::{MatchOutput, Model, Workspace};
+use makegnn::engine::{MatchOutput, Model, Rng, Workspace};
 use makegnn::service::decode_request;
 use makegnn::service::Limits;
 use proptest::prelude::*;
@@ -138,26 +138,9 @@ fn fuzz_one(ws: &mut Workspace, bytes: &[u8]) -> Result<Outcome, String> {
 
 // ---------------------------------------------------------------------------- the mutator
 
-/// SplitMix64: a small deterministic generator (each fuzz input is a function of its seed).
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-    fn chance(&mut self, p: f64) -> bool {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64 > 1.0 - p
-    }
-    fn pick<T: Copy>(&mut self, v: &[T]) -> T {
-        v[self.below(v.len())]
-    }
+/// A random element (each fuzz input is a function of its seed: the project's SplitMix64).
+fn pick<T: Copy>(r: &mut Rng, v: &[T]) -> T {
+    v[r.below(v.len())]
 }
 
 const NASTY: [f32; 12] = [
@@ -177,12 +160,12 @@ const NASTY: [f32; 12] = [
 
 fn mutate_image(r: &mut Rng, im: &mut proto::Image) {
     match r.below(10) {
-        0 => im.width = r.pick(&NASTY),
-        1 => im.height = r.pick(&NASTY),
+        0 => im.width = pick(r, &NASTY),
+        1 => im.height = pick(r, &NASTY),
         2 if !im.keypoints.is_empty() => {
             let i = r.below(im.keypoints.len());
             im.keypoints[i] = if r.chance(0.5) {
-                r.pick(&NASTY)
+                pick(r, &NASTY)
             } else {
                 im.width + 1.0
             };
@@ -213,12 +196,12 @@ fn mutate_image(r: &mut Rng, im: &mut proto::Image) {
             // random bit patterns as f16 descriptors (NaN, infinities, subnormals)
             let n = im.keypoints.len() / 2;
             let len = n * model().config().descriptor_dim * 2;
-            let bytes = (0..len).map(|_| r.next() as u8).collect();
+            let bytes = (0..len).map(|_| r.next_u64() as u8).collect();
             im.descriptors = Some(proto::image::Descriptors::F16Le(bytes));
         }
         7 => {
             let n = im.keypoints.len() / 2;
-            im.scores = (0..n + r.below(2)).map(|_| r.pick(&NASTY)).collect();
+            im.scores = (0..n + r.below(2)).map(|_| pick(r, &NASTY)).collect();
         }
         8 if !im.keypoints.is_empty() => {
             // every keypoint on one spot (degenerate NMS / normalisation)
@@ -232,7 +215,7 @@ fn mutate_image(r: &mut Rng, im: &mut proto::Image) {
             if let Some(proto::image::Descriptors::F32Le(b)) = im.descriptors.as_mut() {
                 if b.len() >= 4 {
                     let i = 4 * r.below(b.len() / 4);
-                    b[i..i + 4].copy_from_slice(&r.pick(&NASTY).to_le_bytes());
+                    b[i..i + 4].copy_from_slice(&pick(r, &NASTY).to_le_bytes());
                 }
             }
         }
@@ -259,18 +242,18 @@ fn mutate_request(r: &mut Rng, req: &mut proto::MatchRequest) {
                     req.image1 = None
                 }
             }
-            5 => req.id = "x".repeat(r.pick(&[0, 1, 256, 257, 5000])),
+            5 => req.id = "x".repeat(pick(r, &[0, 1, 256, 257, 5000])),
             _ => {
                 let o = req.options.get_or_insert_with(Default::default);
                 match r.below(6) {
-                    0 => o.threshold = Some(r.pick(&NASTY)),
+                    0 => o.threshold = Some(pick(r, &NASTY)),
                     1 => {
                         o.sinkhorn_iterations =
-                            Some(r.pick(&[0, 1, 2, 100, 10_000, 10_001, u32::MAX]))
+                            Some(pick(r, &[0, 1, 2, 100, 10_000, 10_001, u32::MAX]))
                     }
-                    2 => o.sampling_ratio = Some(r.pick(&NASTY) as f64),
-                    3 => o.k = Some(r.pick(&[0, 1, 3, 1000, u32::MAX])),
-                    4 => o.sinkhorn_tolerance = Some(r.pick(&NASTY)),
+                    2 => o.sampling_ratio = Some(pick(r, &NASTY) as f64),
+                    3 => o.k = Some(pick(r, &[0, 1, 3, 1000, u32::MAX])),
+                    4 => o.sinkhorn_tolerance = Some(pick(r, &NASTY)),
                     _ => o.return_sampled_indices = !o.return_sampled_indices,
                 }
             }
@@ -291,11 +274,11 @@ fn mutate_bytes(r: &mut Rng, b: &mut Vec<u8>, other: &[u8]) {
             }
             2 if !b.is_empty() => {
                 let i = r.below(b.len());
-                b[i] = r.next() as u8;
+                b[i] = r.next_u64() as u8;
             }
             3 => {
                 let at = r.below(b.len() + 1);
-                let ins: Vec<u8> = (0..1 + r.below(16)).map(|_| r.next() as u8).collect();
+                let ins: Vec<u8> = (0..1 + r.below(16)).map(|_| r.next_u64() as u8).collect();
                 b.splice(at..at, ins);
             }
             _ => {
@@ -312,10 +295,10 @@ fn mutate_bytes(r: &mut Rng, b: &mut Vec<u8>, other: &[u8]) {
 /// The fuzz input made from `seed`.
 fn input(seed: u64) -> Vec<u8> {
     let seeds = corpus();
-    let mut r = Rng(seed);
+    let mut r = Rng::new(seed);
     let base = &seeds[r.below(seeds.len())];
     match r.below(10) {
-        0 => (0..r.below(512)).map(|_| r.next() as u8).collect(),
+        0 => (0..r.below(512)).map(|_| r.next_u64() as u8).collect(),
         1..=3 => {
             let mut b = base.clone();
             let other = &seeds[r.below(seeds.len())];

@@ -99,12 +99,11 @@ proptest! {
     #[test]
     fn permuting_keypoints_permutes_the_output(a in image(40), b in image(40), seed in any::<u64>()) {
         let m = a.kpts.len() / 2;
-        // A permutation of A's keypoints (Fisher-Yates with a small LCG).
+        // A permutation of A's keypoints (Fisher-Yates).
         let mut perm: Vec<usize> = (0..m).collect();
-        let mut s = seed | 1;
+        let mut rng = makegnn::engine::Rng::new(seed);
         for i in (1..m).rev() {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            perm.swap(i, (s >> 33) as usize % (i + 1));
+            perm.swap(i, rng.below(i + 1));
         }
         let pa = Image {
             kpts: perm.iter().flat_map(|&i| [a.kpts[2 * i], a.kpts[2 * i + 1]]).collect(),

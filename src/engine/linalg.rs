@@ -24,7 +24,7 @@ fn dst_view(dst: &mut [f32], stride: usize, rows: usize, cols: usize) -> MatMut<
     .transpose_mut()
 }
 
-/// `dst[rows x cols] (=|+=) alpha * a[rows x k] * b[cols x k]^T`, all row-major with strides.
+/// `dst[rows x cols] (=|+=) a[rows x k] * b[cols x k]^T`, all row-major with strides.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_nt(
     dst: &mut [f32],
@@ -38,37 +38,25 @@ pub fn gemm_nt(
     k: usize,
     accumulate: bool,
 ) {
-    if rows == 0 || cols == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            for r in 0..rows {
-                dst[r * dst_stride..r * dst_stride + cols].fill(0.0);
-            }
-        }
-        return;
-    }
-    let d = dst_view(dst, dst_stride, rows, cols);
-    let l = MatRef::from_row_major_slice_with_stride(
-        &a[..(rows - 1) * a_stride + k],
-        rows,
-        k,
+    gemm(
+        dst,
+        dst_stride,
+        a,
         a_stride,
-    );
-    let r = MatRef::from_row_major_slice_with_stride(
-        &b[..(cols - 1) * b_stride + k],
+        rows,
         cols,
         k,
-        b_stride,
-    )
-    .transpose();
-    let acc = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
-    matmul(d, acc, l, r, 1.0f32, Par::Seq);
+        accumulate,
+        || {
+            MatRef::from_row_major_slice_with_stride(
+                &b[..(cols - 1) * b_stride + k],
+                cols,
+                k,
+                b_stride,
+            )
+            .transpose()
+        },
+    );
 }
 
 /// `dst[rows x cols] (=|+=) a[rows x k] * b[k x cols]`, all row-major with strides.
@@ -85,6 +73,40 @@ pub fn gemm_nn(
     k: usize,
     accumulate: bool,
 ) {
+    gemm(
+        dst,
+        dst_stride,
+        a,
+        a_stride,
+        rows,
+        cols,
+        k,
+        accumulate,
+        || {
+            MatRef::from_row_major_slice_with_stride(
+                &b[..(k - 1) * b_stride + cols],
+                k,
+                cols,
+                b_stride,
+            )
+        },
+    );
+}
+
+/// The body of both: `dst (=|+=) a * right()` with `right()` the k x cols right operand (built
+/// only when there is something to multiply: `b` may be empty when k or cols is 0).
+#[allow(clippy::too_many_arguments)]
+fn gemm<'b>(
+    dst: &mut [f32],
+    dst_stride: usize,
+    a: &[f32],
+    a_stride: usize,
+    rows: usize,
+    cols: usize,
+    k: usize,
+    accumulate: bool,
+    right: impl FnOnce() -> MatRef<'b, f32>,
+) {
     if rows == 0 || cols == 0 {
         return;
     }
@@ -103,18 +125,12 @@ pub fn gemm_nn(
         k,
         a_stride,
     );
-    let r = MatRef::from_row_major_slice_with_stride(
-        &b[..(k - 1) * b_stride + cols],
-        k,
-        cols,
-        b_stride,
-    );
     let acc = if accumulate {
         Accum::Add
     } else {
         Accum::Replace
     };
-    matmul(d, acc, l, r, 1.0f32, Par::Seq);
+    matmul(d, acc, l, right(), 1.0f32, Par::Seq);
 }
 
 /// A 1x1 linear layer `y = W x + b` with `W` stored `out x in` row-major (BatchNorm folded in).

@@ -502,17 +502,11 @@ mod tests {
     use std::sync::atomic::{AtomicUsize, Ordering};
 
     /// Features whose scores Z = f0 . f1 span about +-`spread` (signed, like non-RootSIFT
-    /// descriptors), from a fixed LCG.
+    /// descriptors), from the project's generator.
     fn features(rows: usize, dim: usize, spread: f32, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+        let mut rng = crate::engine::Rng::new(seed);
         (0..rows * dim)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                let u = ((s >> 40) as f32) / ((1u64 << 24) as f32) - 0.5;
-                u * (spread / dim as f32).sqrt() * 3.4
-            })
+            .map(|_| (rng.next_f32() - 0.5) * (spread / dim as f32).sqrt() * 3.4)
             .collect()
     }
 
@@ -645,7 +639,7 @@ mod tests {
     #[test]
     fn sharp_signed_scores_take_the_log_domain_and_match_the_reference() {
         let (m, n, dim) = (70, 90, 16);
-        let (f0, f1) = sharp(m, n, dim, 1);
+        let (f0, f1) = sharp(m, n, dim, 2);
         let mt = matcher(dim, 1.0);
         let asg = run(&mt, &f0, &f1, m, n, 100, 0.0, SinkhornKind::Scaling);
         assert!(

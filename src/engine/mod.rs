@@ -22,6 +22,7 @@ pub(crate) mod linalg;
 pub(crate) mod matching;
 pub(crate) mod mkaca;
 pub(crate) mod nn;
+pub(crate) mod rng;
 pub(crate) mod simd;
 pub(crate) mod weights;
 
@@ -29,6 +30,7 @@ pub use config::{num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO};
 pub use error::{EngineError, WeightsError};
 pub use interrupt::{Interrupt, Never};
 pub use matching::SinkhornKind;
+pub use rng::{mix64, Rng};
 pub use weights::{random_weights, ModelInfo};
 
 use attention::{grow, AttnBufs};

@@ -249,16 +249,8 @@ pub type RawTensor = (String, Vec<usize>, Dtype, Vec<u8>);
 /// PyTorch-style random initial values for every tensor of `cfg` (f32), for benchmarks and
 /// tests that need a full-size model but no trained one.
 pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<RawTensor> {
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407)
-        | 1;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
+    let mut rng = super::Rng::new(seed);
+    let mut next = move || rng.next_f32() * 2.0 - 1.0;
     let mut out = Vec::new();
     for (name, shape) in tensor_specs(cfg) {
         let numel: usize = shape.iter().product();

@@ -36,15 +36,8 @@ impl std::fmt::Debug for WorkerPool {
 /// A deterministic synthetic pair (`n` keypoints per image in a 640 x 480 image, unit-norm
 /// descriptors) for the warm-up forward.
 pub fn synthetic_image(dim: usize, n: usize, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let mut s = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let mut next = move || {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((s >> 40) as f32) / ((1u64 << 24) as f32)
-    };
+    let mut rng = crate::engine::Rng::new(seed);
+    let mut next = move || rng.next_f32();
     let mut kp = Vec::with_capacity(2 * n);
     for _ in 0..n {
         kp.push(next() * 640.0);
