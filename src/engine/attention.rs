@@ -139,21 +139,18 @@ impl Propagation {
             None => {
                 let qkv = grow(&mut bufs.q, nx * 3 * dim);
                 self.qkv.apply(x, nx, qkv);
-                attend(
-                    qkv,
-                    3 * dim,
-                    0,
-                    qkv,
-                    3 * dim,
+                let layout = AttendLayout {
+                    q_stride: 3 * dim,
+                    q_col: 0,
+                    kv_stride: 3 * dim,
+                    k_col: dim,
+                    v_col: 2 * dim,
+                    queries: nx,
+                    keys: nx,
                     dim,
-                    2 * dim,
-                    nx,
-                    nx,
-                    dim,
-                    self.heads,
-                    att,
-                    stop,
-                );
+                    heads: self.heads,
+                };
+                attend(qkv, qkv, layout, att, stop);
             }
             Some((y, ny, w)) => {
                 let q = grow(&mut bufs.q, nx * dim);
@@ -170,21 +167,18 @@ impl Propagation {
                             }
                         });
                 }
-                attend(
-                    q,
+                let layout = AttendLayout {
+                    q_stride: dim,
+                    q_col: 0,
+                    kv_stride: 2 * dim,
+                    k_col: 0,
+                    v_col: dim,
+                    queries: nx,
+                    keys: ny,
                     dim,
-                    0,
-                    kv,
-                    2 * dim,
-                    0,
-                    dim,
-                    nx,
-                    ny,
-                    dim,
-                    self.heads,
-                    att,
-                    stop,
-                );
+                    heads: self.heads,
+                };
+                attend(q, kv, layout, att, stop);
             }
         }
         self.post(x, att, nx, out);
@@ -227,26 +221,38 @@ impl Propagation {
     }
 }
 
-/// Multi-head attention `out[nx x D] = softmax(Q K^T) V` per head (Q pre-scaled).
-/// `q` rows have stride `qs` with Q at column `qo`; `kv` rows have stride `kvs` with K at column
-/// `ko` and V at column `vo`. Heads are contiguous channel blocks of width D / H. Each query
-/// block first polls `stop` and is skipped once it has fired.
-#[allow(clippy::too_many_arguments)]
-fn attend(
-    q: &[f32],
-    qs: usize,
-    qo: usize,
-    kv: &[f32],
-    kvs: usize,
-    ko: usize,
-    vo: usize,
-    nx: usize,
-    ny: usize,
+/// Where [`attend`] finds Q, K and V in its row-major buffers, and the problem's size.
+#[derive(Clone, Copy, Debug)]
+struct AttendLayout {
+    /// Row stride of the query buffer, and the column where Q starts in a row.
+    q_stride: usize,
+    q_col: usize,
+    /// Row stride of the key/value buffer, and the columns where K and V start in a row.
+    kv_stride: usize,
+    k_col: usize,
+    v_col: usize,
+    queries: usize,
+    keys: usize,
+    /// Channels D (all heads) and the number of heads H.
     dim: usize,
     heads: usize,
-    out: &mut [f32],
-    stop: &dyn Interrupt,
-) {
+}
+
+/// Multi-head attention `out[queries x D] = softmax(Q K^T) V` per head (Q pre-scaled), with Q,
+/// K and V placed in `q` and `kv` as `layout` says. Heads are contiguous channel blocks of width
+/// D / H. Each query block first polls `stop` and is skipped once it has fired.
+fn attend(q: &[f32], kv: &[f32], layout: AttendLayout, out: &mut [f32], stop: &dyn Interrupt) {
+    let AttendLayout {
+        q_stride: qs,
+        q_col: qo,
+        kv_stride: kvs,
+        k_col: ko,
+        v_col: vo,
+        queries: nx,
+        keys: ny,
+        dim,
+        heads,
+    } = layout;
     let d = dim / heads;
     let bk = ny.min(BK);
     out[..nx * dim]

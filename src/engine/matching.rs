@@ -86,6 +86,7 @@ impl Matcher {
     }
 
     /// Fill `k` with Z (or K = exp(Z - rowmax) when `exp` is set, rowmax into `rmax`).
+    #[allow(clippy::too_many_arguments)]
     fn scores(
         &self,
         md0: &[f32],
@@ -603,6 +604,7 @@ mod tests {
             .collect()
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run(
         mt: &Matcher,
         f0: &[f32],

@@ -9,7 +9,7 @@
 //! the pool (`ThreadPool::install`).
 
 // Index loops are the clearest form for the numerical kernels here.
-#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+#![allow(clippy::needless_range_loop)]
 
 pub(crate) mod attention;
 pub(crate) mod bcas;
@@ -109,13 +109,20 @@ pub struct MatchOutput {
 /// so a warm workspace makes no large allocation per call. One per worker.
 #[derive(Default, Debug)]
 pub struct Workspace {
-    p: [Vec<f32>; 2],
-    enc_in: Vec<f32>,
-    f: [Vec<f32>; 2],
-    t: [Vec<f32>; 2],
+    /// Normalized keypoints of each image, (x, y) interleaved.
+    positions: [Vec<f32>; 2],
+    /// The encoder's input rows (position, score, descriptor) of the image being encoded.
+    encoder_input: Vec<f32>,
+    /// Per-point features of each image, n x D: updated in place by every layer.
+    features: [Vec<f32>; 2],
+    /// Scratch of the same shape as `features` for the ICA layers.
+    scratch: [Vec<f32>; 2],
+    /// Matchability gamma of each image's points (the latest BCAS layer's).
     gamma: [Vec<f32>; 2],
-    fg: [Vec<f32>; 2],
-    idx: [Vec<u32>; 2],
+    /// Each image's gamma-weighted mean feature (D), the BCAS predictor's global context.
+    pooled: [Vec<f32>; 2],
+    /// Indices sampled as matchable by the latest BCAS layer.
+    sampled: [Vec<u32>; 2],
     attn: AttnBufs,
     pred: PredBufs,
     mk: MkacaBufs,
@@ -383,38 +390,41 @@ impl Model {
         let imgs = [a, b];
 
         // Encoder.
-        let t0 = Instant::now();
+        let encoder_start = Instant::now();
         for s in 0..2 {
-            let p = grow(&mut ws.p[s], 2 * ns[s]);
-            encoder::normalize_keypoints(imgs[s].keypoints, imgs[s].width, imgs[s].height, p);
-            let inp = grow(&mut ws.enc_in, ns[s] * self.encoder.in_channels());
-            let f = grow(&mut ws.f[s], ns[s] * dim);
+            let pos = grow(&mut ws.positions[s], 2 * ns[s]);
+            encoder::normalize_keypoints(imgs[s].keypoints, imgs[s].width, imgs[s].height, pos);
+            let input = grow(&mut ws.encoder_input, ns[s] * self.encoder.in_channels());
+            let feat = grow(&mut ws.features[s], ns[s] * dim);
             self.encoder
-                .forward(p, imgs[s].scores, imgs[s].descriptors, ns[s], inp, f);
+                .forward(pos, imgs[s].scores, imgs[s].descriptors, ns[s], input, feat);
         }
-        let [f0, f1] = &mut ws.f;
-        let [t0b, t1b] = &mut ws.t;
+        let [f0, f1] = &mut ws.features;
+        let [scratch0, scratch1] = &mut ws.scratch;
         let (f0, f1) = (&mut f0[..m * dim], &mut f1[..n * dim]);
-        let (tb0, tb1) = (grow(t0b, m * dim), grow(t1b, n * dim));
+        let (scratch0, scratch1) = (grow(scratch0, m * dim), grow(scratch1, n * dim));
         if let Some(it) = inter.as_mut() {
             it.enc = [f0.to_vec(), f1.to_vec()];
         }
-        out.times.encoder = t0.elapsed();
+        out.times.encoder = encoder_start.elapsed();
 
         // ICA layers.
-        let t1 = Instant::now();
+        let ica_start = Instant::now();
         for layer in &self.ica {
             check()?;
-            layer.forward(f0, f1, m, n, tb0, tb1, &mut ws.attn, stop);
+            layer.forward(f0, f1, m, n, scratch0, scratch1, &mut ws.attn, stop);
             if let Some(it) = inter.as_mut() {
                 it.layers.push([f0.to_vec(), f1.to_vec()]);
             }
         }
-        out.times.ica = t1.elapsed();
+        out.times.ica = ica_start.elapsed();
 
         // BCAS + MKACA layers.
         if !self.bcas.is_empty() {
-            let radius = [bcas::nms_radius(&ws.p[0], m), bcas::nms_radius(&ws.p[1], n)];
+            let radius = [
+                bcas::nms_radius(&ws.positions[0], m),
+                bcas::nms_radius(&ws.positions[1], n),
+            ];
             let ks = [
                 num_samples(m, opts.ratio, opts.k),
                 num_samples(n, opts.ratio, opts.k),
@@ -423,42 +433,43 @@ impl Model {
             let (g0, g1) = (grow(g0, m), grow(g1, n));
             for (l, (pred, mk)) in self.bcas.iter().zip(&self.mkaca).enumerate() {
                 check()?;
-                let tb = Instant::now();
-                let [fg0, fg1] = &mut ws.fg;
-                let (fg0, fg1) = (grow(fg0, dim), grow(fg1, dim));
-                bcas::weighted_pool(f0, m, dim, (l > 0).then_some(&*g0), fg0);
-                bcas::weighted_pool(f1, n, dim, (l > 0).then_some(&*g1), fg1);
-                pred.forward(f0, m, fg0, fg1, g0, &mut ws.pred);
-                pred.forward(f1, n, fg1, fg0, g1, &mut ws.pred);
+                let bcas_start = Instant::now();
+                let [pooled0, pooled1] = &mut ws.pooled;
+                let (pooled0, pooled1) = (grow(pooled0, dim), grow(pooled1, dim));
+                bcas::weighted_pool(f0, m, dim, (l > 0).then_some(&*g0), pooled0);
+                bcas::weighted_pool(f1, n, dim, (l > 0).then_some(&*g1), pooled1);
+                pred.forward(f0, m, pooled0, pooled1, g0, &mut ws.pred);
+                pred.forward(f1, n, pooled1, pooled0, g1, &mut ws.pred);
                 bcas::sample(
-                    &ws.p[0],
+                    &ws.positions[0],
                     g0,
                     radius[0],
                     ks[0],
-                    &mut ws.idx[0],
+                    &mut ws.sampled[0],
                     &mut ws.sample,
                 );
                 bcas::sample(
-                    &ws.p[1],
+                    &ws.positions[1],
                     g1,
                     radius[1],
                     ks[1],
-                    &mut ws.idx[1],
+                    &mut ws.sampled[1],
                     &mut ws.sample,
                 );
                 if opts.return_indices {
-                    out.sampled.push([ws.idx[0].clone(), ws.idx[1].clone()]);
+                    out.sampled
+                        .push([ws.sampled[0].clone(), ws.sampled[1].clone()]);
                 }
                 if let Some(it) = inter.as_mut() {
                     it.gammas.push([g0.to_vec(), g1.to_vec()]);
                 }
-                out.times.bcas += tb.elapsed();
-                let tm = Instant::now();
+                out.times.bcas += bcas_start.elapsed();
+                let mkaca_start = Instant::now();
                 mk.forward(
                     [&mut *f0, &mut *f1],
                     [m, n],
                     [g0, g1],
-                    [&ws.idx[0], &ws.idx[1]],
+                    [&ws.sampled[0], &ws.sampled[1]],
                     dim,
                     &mut ws.mk,
                     &mut ws.attn,
@@ -467,13 +478,13 @@ impl Model {
                 if let Some(it) = inter.as_mut() {
                     it.layers.push([f0.to_vec(), f1.to_vec()]);
                 }
-                out.times.mkaca += tm.elapsed();
+                out.times.mkaca += mkaca_start.elapsed();
             }
         }
 
         // Optimal matching.
         check()?;
-        let t3 = Instant::now();
+        let matching_start = Instant::now();
         let asg = self.matcher.forward(
             f0,
             m,
@@ -486,7 +497,7 @@ impl Model {
             &mut ws.sink,
             stop,
         )?;
-        out.times.matching = t3.elapsed();
+        out.times.matching = matching_start.elapsed();
         if self.bcas.is_empty() {
             out.matchability0 = asg.assigned0;
             out.matchability1 = asg.assigned1;
