@@ -7,7 +7,8 @@
 //! gRPC service and never pass through here.
 
 use super::error::{RejectReason, ServiceError};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use super::lifecycle::{Lifecycle, Phase};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 #[derive(Debug)]
@@ -16,8 +17,7 @@ pub struct Admission {
     max_cost: usize,
     requests: AtomicUsize,
     cost: AtomicUsize,
-    ready: AtomicBool,
-    draining: AtomicBool,
+    lifecycle: Arc<Lifecycle>,
 }
 
 /// A reservation of queue capacity; dropping it gives the capacity back.
@@ -43,24 +43,23 @@ fn reserve(counter: &AtomicUsize, amount: usize, max: usize) -> Result<(), usize
 }
 
 impl Admission {
-    pub fn new(max_requests: usize, max_cost: usize) -> Arc<Self> {
+    /// Admission bounds; requests are refused unless `lifecycle` is serving.
+    pub fn new(max_requests: usize, max_cost: usize, lifecycle: Arc<Lifecycle>) -> Arc<Self> {
         Arc::new(Admission {
             max_requests,
             max_cost,
             requests: AtomicUsize::new(0),
             cost: AtomicUsize::new(0),
-            ready: AtomicBool::new(false),
-            draining: AtomicBool::new(false),
+            lifecycle,
         })
     }
 
     /// Reserve room for one request of `cost` keypoints.
     pub fn try_admit(self: &Arc<Self>, cost: usize) -> Result<Permit, ServiceError> {
-        if self.draining.load(Ordering::Acquire) {
-            return Err(ServiceError::Draining);
-        }
-        if !self.ready.load(Ordering::Acquire) {
-            return Err(ServiceError::NotReady);
+        match self.lifecycle.phase() {
+            Phase::Serving => {}
+            Phase::Draining => return Err(ServiceError::Draining),
+            Phase::Starting | Phase::Failed(_) => return Err(ServiceError::NotReady),
         }
         reserve(&self.requests, 1, self.max_requests).map_err(|queued| {
             ServiceError::Overloaded {
@@ -84,23 +83,6 @@ impl Admission {
         })
     }
 
-    pub fn set_ready(&self) {
-        self.ready.store(true, Ordering::Release);
-    }
-
-    pub fn is_ready(&self) -> bool {
-        self.ready.load(Ordering::Acquire)
-    }
-
-    /// Stop admitting for good (shutdown).
-    pub fn start_draining(&self) {
-        self.draining.store(true, Ordering::Release);
-    }
-
-    pub fn is_draining(&self) -> bool {
-        self.draining.load(Ordering::Acquire)
-    }
-
     /// Requests currently holding a permit.
     #[cfg(test)]
     pub fn queued_requests(&self) -> usize {
@@ -120,9 +102,10 @@ mod tests {
 
     #[test]
     fn bounds_and_release() {
-        let a = Admission::new(2, 100);
+        let life = Arc::new(Lifecycle::default());
+        let a = Admission::new(2, 100, Arc::clone(&life));
         assert_eq!(a.try_admit(1).unwrap_err(), ServiceError::NotReady);
-        a.set_ready();
+        life.serve();
         let p1 = a.try_admit(60).unwrap();
         let e = a.try_admit(60).unwrap_err();
         assert!(matches!(
@@ -145,7 +128,7 @@ mod tests {
         assert_eq!(a.queued_requests(), 1);
         assert_eq!(a.queued_keypoints(), 40);
         let _p3 = a.try_admit(60).unwrap();
-        a.start_draining();
+        life.drain();
         assert_eq!(a.try_admit(0).unwrap_err(), ServiceError::Draining);
     }
 }

@@ -7,13 +7,14 @@ use super::config::{Limits, Threads};
 use super::deadline::{effective_deadline, Arrival};
 use super::decode::{decode_one_to_many, decode_planned, plan_one_to_many, plan_request};
 use super::error::{RejectReason, ServiceError};
+use super::lifecycle::{Lifecycle, Phase};
 use super::metrics::Metrics;
 use super::proto::{self, matcher_server::Matcher};
 use super::queue::{Job, JobResult, Queue};
 use crate::engine::Model;
 use std::sync::Arc;
 use std::time::Instant;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinSet;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
@@ -28,8 +29,8 @@ pub struct Shared {
     pub admission: Arc<Admission>,
     pub queue: Arc<Queue>,
     pub metrics: Arc<Metrics>,
-    /// Flips to true when draining starts (ends open streams).
-    pub draining: watch::Receiver<bool>,
+    /// Starting / serving / draining (draining ends open streams).
+    pub lifecycle: Arc<Lifecycle>,
 }
 
 /// Counts a request as in flight while its handler lives; a handler dropped before answering
@@ -106,6 +107,15 @@ fn to_response(id: String, r: JobResult) -> proto::MatchResponse {
 }
 
 impl Shared {
+    /// Cheap refusals first: no decoding work while warming up or draining.
+    fn refuse_unless_serving(&self) -> Result<(), ServiceError> {
+        match self.lifecycle.phase() {
+            Phase::Serving => Ok(()),
+            Phase::Draining => Err(ServiceError::Draining),
+            Phase::Starting | Phase::Failed(_) => Err(ServiceError::NotReady),
+        }
+    }
+
     /// One request through validate -> admit -> queue -> (worker) -> response.
     async fn run_one(
         &self,
@@ -127,13 +137,7 @@ impl Shared {
         req: proto::MatchRequest,
         deadline: Option<Instant>,
     ) -> Result<proto::MatchResponse, ServiceError> {
-        // Cheap refusals first: no decoding work while draining or warming up.
-        if self.admission.is_draining() {
-            return Err(ServiceError::Draining);
-        }
-        if !self.admission.is_ready() {
-            return Err(ServiceError::NotReady);
-        }
+        self.refuse_unless_serving()?;
         // Admission before the descriptor bytes are decoded: refusing a request costs only
         // reading its counts and options.
         let plan = plan_request(&self.model, &self.limits, &req)?;
@@ -160,7 +164,7 @@ impl Shared {
             }
         };
         let result = answer.map_err(|_| {
-            if self.admission.is_draining() {
+            if self.lifecycle.is_draining() {
                 ServiceError::Draining
             } else {
                 ServiceError::Internal("the request was dropped by the worker pool".into())
@@ -191,12 +195,7 @@ impl Shared {
         req: proto::OneToManyRequest,
         deadline: Option<Instant>,
     ) -> Result<proto::OneToManyResponse, ServiceError> {
-        if self.admission.is_draining() {
-            return Err(ServiceError::Draining);
-        }
-        if !self.admission.is_ready() {
-            return Err(ServiceError::NotReady);
-        }
+        self.refuse_unless_serving()?;
         let plans = plan_one_to_many(&self.model, &self.limits, &req)?;
         // All or none: a refusal drops the permits taken so far, leaving nothing queued.
         let permits = plans
@@ -232,7 +231,7 @@ impl Shared {
                 }
             };
             let result = answer.map_err(|_| {
-                if self.admission.is_draining() {
+                if self.lifecycle.is_draining() {
                     ServiceError::Draining
                 } else {
                     ServiceError::Internal("the request was dropped by the worker pool".into())
@@ -326,11 +325,13 @@ async fn drive_stream(
     deadline: Option<Instant>,
 ) {
     let window = shared.limits.stream_window.max(1);
-    let mut draining = shared.draining.clone();
+    let mut phase = shared.lifecycle.watch();
     let mut tasks: JoinSet<proto::MatchStreamResponse> = JoinSet::new();
-    let mut reading = true;
-    let mut watch_drain = true;
-    let mut ended_by_drain = false;
+    // A drain that began before this stream subscribed ends it at once.
+    let already_draining = *phase.borrow() == Phase::Draining;
+    let mut reading = !already_draining;
+    let mut watch_drain = !already_draining;
+    let mut ended_by_drain = already_draining;
     loop {
         if !reading && tasks.is_empty() {
             break;
@@ -350,9 +351,12 @@ async fn drive_stream(
                     return;
                 }
             }
-            changed = draining.changed(), if watch_drain => {
-                watch_drain = false;
-                if changed.is_ok() && *draining.borrow() && reading {
+            changed = phase.changed(), if watch_drain => {
+                let draining = *phase.borrow_and_update() == Phase::Draining;
+                if changed.is_err() || draining {
+                    watch_drain = false;
+                }
+                if changed.is_ok() && draining && reading {
                     reading = false;
                     ended_by_drain = true;
                 }
@@ -404,7 +408,7 @@ impl Matcher for MatcherService {
         &self,
         request: Request<Streaming<proto::MatchRequest>>,
     ) -> Result<Response<Self::MatchStreamStream>, Status> {
-        if self.shared.admission.is_draining() {
+        if self.shared.lifecycle.is_draining() {
             return Err(ServiceError::Draining.to_status());
         }
         let (_, deadline) = arrival_and_deadline(&request);

@@ -14,6 +14,7 @@ pub(crate) mod deadline;
 pub(crate) mod decode;
 pub(crate) mod error;
 pub(crate) mod grpc;
+pub(crate) mod lifecycle;
 pub(crate) mod metrics;
 pub(crate) mod queue;
 pub(crate) mod server;

@@ -4,9 +4,10 @@
 use super::admission::Admission;
 use super::auth::BearerAuth;
 use super::backend::Backend;
-use super::config::{check_limits, resolve_threads, ServeConfig};
+use super::config::{check_limits, resolve_threads, ServeConfig, Threads};
 use super::deadline::ArrivalLayer;
 use super::grpc::{MatcherService, Shared};
+use super::lifecycle::{Lifecycle, Phase};
 use super::metrics::{serve_http, Metrics, StatsSnapshot};
 use super::proto::{self, matcher_server::MatcherServer};
 use super::queue::{BatchPolicy, Queue};
@@ -17,7 +18,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use thiserror::Error;
 use tokio::net::TcpListener;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
@@ -62,24 +63,15 @@ pub struct ShutdownReport {
     pub stats: StatsSnapshot,
 }
 
-#[derive(Clone, Debug, PartialEq, Eq)]
-enum Readiness {
-    Starting,
-    Ready,
-    Failed(String),
-}
-
 /// A started server. Drop it only after [`RunningServer::shutdown`].
 pub struct RunningServer {
     addr: SocketAddr,
     metrics_addr: Option<SocketAddr>,
     shared: Arc<Shared>,
     health: HealthReporter,
-    drain_tx: watch::Sender<bool>,
-    ready_rx: watch::Receiver<Readiness>,
     stop_grpc: Option<oneshot::Sender<()>>,
     stop_metrics: Option<oneshot::Sender<()>>,
-    grpc_task: JoinHandle<Result<(), tonic::transport::Error>>,
+    grpc_task: GrpcTask,
     workers: Option<WorkerPool>,
     drain_timeout: Duration,
 }
@@ -107,11 +99,79 @@ pub async fn start(cfg: ServeConfig, model: Arc<Model>) -> Result<RunningServer,
 
 /// [`start`] with the workers running `backend` instead of the model's own forward; `model`
 /// still defines the config that requests are validated against and `GetModelInfo` reports.
+/// The steps, in order: check the configuration (limits, thread layout, TLS, token), build the
+/// shared state, bind the listeners (so a bad address fails before any thread starts), serve
+/// gRPC and `/metrics`, start the workers, and turn SERVING on once they have warmed up.
 pub async fn start_with_backend(
     cfg: ServeConfig,
     model: Arc<Model>,
     backend: Arc<dyn Backend>,
 ) -> Result<RunningServer, StartError> {
+    let threads = thread_layout(&cfg)?;
+    let tls = tls_server(&cfg)?;
+    if let Some(t) = &cfg.auth_token {
+        super::auth::check_token(&t.0).map_err(StartError::Config)?;
+    }
+    let shared = shared_state(&cfg, Arc::clone(&model), threads);
+
+    let (listener, addr) = bind(cfg.addr).await?;
+    let metrics_listener = match cfg.metrics_addr {
+        Some(a) => Some(bind(a).await?),
+        None => None,
+    };
+    let metrics_addr = metrics_listener.as_ref().map(|(_, a)| *a);
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    set_health(&health, ServingStatus::NotServing).await;
+    let (stop_grpc, grpc_task) = serve_grpc(&cfg, &shared, tls, health_service, listener)?;
+    let stop_metrics = metrics_listener.map(|(l, _)| serve_metrics(l, Arc::clone(&shared.metrics)));
+
+    let (wtx, wrx) = std::sync::mpsc::channel();
+    let workers = WorkerPool::spawn(
+        PoolLayout {
+            workers: threads.workers,
+            threads_per_worker: threads.threads_per_worker,
+            warmup_keypoints: cfg.warmup_keypoints,
+        },
+        Arc::clone(&model),
+        backend,
+        Arc::clone(&shared.queue),
+        Arc::clone(&shared.metrics),
+        wtx,
+    )
+    .map_err(|e| StartError::Workers(e.to_string()))?;
+    serve_when_warm(
+        wrx,
+        threads.workers,
+        health.clone(),
+        Arc::clone(&shared.lifecycle),
+    );
+
+    tracing::info!(
+        %addr,
+        metrics = ?metrics_addr,
+        workers = threads.workers,
+        threads_per_worker = threads.threads_per_worker,
+        model = %model.info().name,
+        version = %model.info().version,
+        "listening"
+    );
+    Ok(RunningServer {
+        addr,
+        metrics_addr,
+        shared,
+        health,
+        stop_grpc: Some(stop_grpc),
+        stop_metrics,
+        grpc_task,
+        workers: Some(workers),
+        drain_timeout: cfg.drain_timeout,
+    })
+}
+
+/// The checked limits and the worker layout for this machine's cores (clamped, with a warning,
+/// rather than oversubscribed).
+fn thread_layout(cfg: &ServeConfig) -> Result<Threads, StartError> {
     check_limits(&cfg.limits).map_err(StartError::Config)?;
     let cores = cfg
         .cores
@@ -127,9 +187,44 @@ pub async fn start_with_backend(
             "{why}; clamped to avoid oversubscribing the cores"
         );
     }
+    Ok(threads)
+}
+
+/// A tonic server builder with TLS, checked before anything binds so a bad certificate leaves
+/// no socket open.
+fn tls_server(cfg: &ServeConfig) -> Result<Option<tonic::transport::Server>, StartError> {
+    use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+    let Some(tls) = &cfg.tls else {
+        return Ok(None);
+    };
+    let mut t = ServerTlsConfig::new()
+        .identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem))
+        // A peer that stalls its handshake gives its socket back after 10 s.
+        .timeout(Duration::from_secs(10));
+    if let Some(ca) = &tls.client_ca_pem {
+        t = t.client_ca_root(Certificate::from_pem(ca));
+    }
+    let builder = tonic::transport::Server::builder()
+        .tls_config(t)
+        .map_err(|e| {
+            StartError::Tls(match std::error::Error::source(&e) {
+                Some(src) => format!("{e}: {src}"),
+                None => e.to_string(),
+            })
+        })?;
+    Ok(Some(builder))
+}
+
+/// What the handlers, the workers and the server control share.
+fn shared_state(cfg: &ServeConfig, model: Arc<Model>, threads: Threads) -> Arc<Shared> {
     let limits = cfg.limits.clone();
     let metrics = Arc::new(Metrics::new());
-    let admission = Admission::new(limits.max_queued_requests, limits.max_queued_keypoints);
+    let lifecycle = Arc::new(Lifecycle::default());
+    let admission = Admission::new(
+        limits.max_queued_requests,
+        limits.max_queued_keypoints,
+        Arc::clone(&lifecycle),
+    );
     let queue = Queue::new(
         BatchPolicy {
             max_pairs: limits.max_batch_pairs,
@@ -138,71 +233,37 @@ pub async fn start_with_backend(
         },
         Arc::clone(&metrics),
     );
-    let (drain_tx, drain_rx) = watch::channel(false);
-    let shared = Arc::new(Shared {
-        model: Arc::clone(&model),
-        limits: limits.clone(),
+    Arc::new(Shared {
+        model,
+        limits,
         threads,
-        admission: Arc::clone(&admission),
-        queue: Arc::clone(&queue),
-        metrics: Arc::clone(&metrics),
-        draining: drain_rx,
-    });
+        admission,
+        queue,
+        metrics,
+        lifecycle,
+    })
+}
 
-    // TLS material is checked before anything binds, so a bad certificate leaves no socket open.
-    let tls_builder = match &cfg.tls {
-        Some(tls) => {
-            use tonic::transport::{Certificate, Identity, ServerTlsConfig};
-            let mut t = ServerTlsConfig::new()
-                .identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem))
-                // A peer that stalls its handshake gives its socket back after 10 s.
-                .timeout(Duration::from_secs(10));
-            if let Some(ca) = &tls.client_ca_pem {
-                t = t.client_ca_root(Certificate::from_pem(ca));
-            }
-            Some(
-                tonic::transport::Server::builder()
-                    .tls_config(t)
-                    .map_err(|e| {
-                        StartError::Tls(match std::error::Error::source(&e) {
-                            Some(src) => format!("{e}: {src}"),
-                            None => e.to_string(),
-                        })
-                    })?,
-            )
-        }
-        None => None,
-    };
-    if let Some(t) = &cfg.auth_token {
-        super::auth::check_token(&t.0).map_err(StartError::Config)?;
-    }
+async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), StartError> {
+    let bind_error = |source| StartError::Bind { addr, source };
+    let listener = TcpListener::bind(addr).await.map_err(bind_error)?;
+    let local = listener.local_addr().map_err(bind_error)?;
+    Ok((listener, local))
+}
 
-    // Listeners first, so a bad address fails before any thread starts.
-    let listener = TcpListener::bind(cfg.addr)
-        .await
-        .map_err(|source| StartError::Bind {
-            addr: cfg.addr,
-            source,
-        })?;
-    let addr = listener.local_addr().map_err(|source| StartError::Bind {
-        addr: cfg.addr,
-        source,
-    })?;
-    let (metrics_listener, metrics_addr) = match cfg.metrics_addr {
-        Some(a) => {
-            let l = TcpListener::bind(a)
-                .await
-                .map_err(|source| StartError::Bind { addr: a, source })?;
-            let local = l
-                .local_addr()
-                .map_err(|source| StartError::Bind { addr: a, source })?;
-            (Some(l), Some(local))
-        }
-        None => (None, None),
-    };
+type GrpcTask = JoinHandle<Result<(), tonic::transport::Error>>;
 
-    let (health, health_service) = tonic_health::server::health_reporter();
-    set_health(&health, ServingStatus::NotServing).await;
+/// Serve health, reflection (v1 and v1alpha) and the Matcher (behind the bearer-token check) on
+/// `listener` until the returned sender fires.
+fn serve_grpc(
+    cfg: &ServeConfig,
+    shared: &Arc<Shared>,
+    tls: Option<tonic::transport::Server>,
+    health_service: tonic_health::pb::health_server::HealthServer<
+        impl tonic_health::pb::health_server::Health,
+    >,
+    listener: TcpListener,
+) -> Result<(oneshot::Sender<()>, GrpcTask), StartError> {
     let reflection = |b: tonic_reflection::server::Builder<'static>| {
         b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -213,17 +274,18 @@ pub async fn start_with_backend(
     let refl_v1alpha = reflection(tonic_reflection::server::Builder::configure())
         .build_v1alpha()
         .map_err(|e| StartError::Reflection(e.to_string()))?;
-    let matcher = MatcherServer::new(MatcherService::new(Arc::clone(&shared)))
+    let limits = &shared.limits;
+    let matcher = MatcherServer::new(MatcherService::new(Arc::clone(shared)))
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
     let auth = BearerAuth::new(
         cfg.auth_token.as_ref().map(|s| s.0.as_str()),
-        Arc::clone(&metrics),
+        Arc::clone(&shared.metrics),
     );
     let matcher = tonic::service::interceptor::InterceptedService::new(matcher, auth);
 
-    let (stop_grpc, stop_grpc_rx) = oneshot::channel::<()>();
-    let mut builder = tls_builder.unwrap_or_else(tonic::transport::Server::builder);
+    let (stop, stop_rx) = oneshot::channel::<()>();
+    let mut builder = tls.unwrap_or_else(tonic::transport::Server::builder);
     if let Some(age) = cfg.max_connection_age {
         builder = builder
             .max_connection_age(age)
@@ -235,107 +297,74 @@ pub async fn start_with_backend(
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
         .add_service(matcher);
-    let grpc_task = tokio::spawn(router.serve_with_incoming_shutdown(
+    let task = tokio::spawn(router.serve_with_incoming_shutdown(
         tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
         async {
-            let _ = stop_grpc_rx.await;
+            let _ = stop_rx.await;
         },
     ));
+    Ok((stop, task))
+}
 
-    let stop_metrics = metrics_listener.map(|l| {
-        let (tx, rx) = oneshot::channel::<()>();
-        let m = Arc::clone(&metrics);
-        tokio::spawn(async move {
-            let upkeep = {
-                let m = Arc::clone(&m);
-                async move {
-                    loop {
-                        tokio::time::sleep(Duration::from_secs(5)).await;
-                        m.upkeep();
-                    }
+/// Serve `/metrics` (and the histogram upkeep) until the returned sender fires.
+fn serve_metrics(listener: TcpListener, metrics: Arc<Metrics>) -> oneshot::Sender<()> {
+    let (tx, rx) = oneshot::channel::<()>();
+    tokio::spawn(async move {
+        let upkeep = {
+            let m = Arc::clone(&metrics);
+            async move {
+                loop {
+                    tokio::time::sleep(Duration::from_secs(5)).await;
+                    m.upkeep();
                 }
-            };
-            tokio::select! {
-                _ = serve_http(l, m, async { let _ = rx.await; }) => {}
-                _ = upkeep => {}
             }
-        });
-        tx
+        };
+        tokio::select! {
+            _ = serve_http(listener, metrics, async { let _ = rx.await; }) => {}
+            _ = upkeep => {}
+        }
     });
+    tx
+}
 
-    // Workers: each warms up, then reports; readiness flips when all have.
-    let (wtx, wrx) = std::sync::mpsc::channel();
-    let workers = WorkerPool::spawn(
-        PoolLayout {
-            workers: threads.workers,
-            threads_per_worker: threads.threads_per_worker,
-            warmup_keypoints: cfg.warmup_keypoints,
-        },
-        Arc::clone(&model),
-        backend,
-        Arc::clone(&queue),
-        Arc::clone(&metrics),
-        wtx,
-    )
-    .map_err(|e| StartError::Workers(e.to_string()))?;
-    let (ready_tx, ready_rx) = watch::channel(Readiness::Starting);
-    {
-        let (health, admission, n) = (health.clone(), Arc::clone(&admission), threads.workers);
-        tokio::spawn(async move {
-            let t0 = Instant::now();
-            let outcome = tokio::task::spawn_blocking(move || {
-                for _ in 0..n {
-                    match wrx.recv() {
-                        Ok(Ok(())) => {}
-                        Ok(Err(e)) => return Err(e),
-                        Err(_) => return Err("a worker exited during warm-up".to_string()),
-                    }
-                }
-                Ok(())
-            })
-            .await
-            .unwrap_or_else(|e| Err(format!("warm-up task failed: {e}")));
-            match outcome {
-                Ok(()) => {
-                    if !admission.is_draining() {
-                        admission.set_ready();
-                        set_health(&health, ServingStatus::Serving).await;
-                    }
-                    tracing::info!(
-                        warmup_ms = t0.elapsed().as_millis() as u64,
-                        "model warmed up; SERVING"
-                    );
-                    let _ = ready_tx.send(Readiness::Ready);
-                }
-                Err(e) => {
-                    tracing::error!(error = %e, "warm-up failed; staying NOT_SERVING");
-                    let _ = ready_tx.send(Readiness::Failed(e));
+/// Wait (off the runtime) for every worker's warm-up report, then SERVING, unless a drain has
+/// begun meanwhile; a failed warm-up leaves the server NOT_SERVING with the reason.
+fn serve_when_warm(
+    reports: std::sync::mpsc::Receiver<Result<(), String>>,
+    workers: usize,
+    health: HealthReporter,
+    lifecycle: Arc<Lifecycle>,
+) {
+    tokio::spawn(async move {
+        let t0 = Instant::now();
+        let outcome = tokio::task::spawn_blocking(move || {
+            for _ in 0..workers {
+                match reports.recv() {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => return Err(e),
+                    Err(_) => return Err("a worker exited during warm-up".to_string()),
                 }
             }
-        });
-    }
-    tracing::info!(
-        %addr,
-        metrics = ?metrics_addr,
-        workers = threads.workers,
-        threads_per_worker = threads.threads_per_worker,
-        model = %model.info().name,
-        version = %model.info().version,
-        "listening"
-    );
-    Ok(RunningServer {
-        addr,
-        metrics_addr,
-        shared,
-        health,
-        drain_tx,
-        ready_rx,
-        stop_grpc: Some(stop_grpc),
-        stop_metrics,
-        grpc_task,
-        workers: Some(workers),
-        drain_timeout: cfg.drain_timeout,
-    })
+            Ok(())
+        })
+        .await
+        .unwrap_or_else(|e| Err(format!("warm-up task failed: {e}")));
+        match outcome {
+            Ok(()) => {
+                if lifecycle.serve() {
+                    set_health(&health, ServingStatus::Serving).await;
+                }
+                tracing::info!(
+                    warmup_ms = t0.elapsed().as_millis() as u64,
+                    "model warmed up; SERVING"
+                );
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "warm-up failed; staying NOT_SERVING");
+                lifecycle.fail(e);
+            }
+        }
+    });
 }
 
 impl RunningServer {
@@ -355,12 +384,15 @@ impl RunningServer {
 
     /// Wait until the warm-up has finished (SERVING) or failed.
     pub async fn wait_ready(&self) -> Result<(), StartError> {
-        let mut rx = self.ready_rx.clone();
+        let mut rx = self.shared.lifecycle.watch();
         loop {
             match &*rx.borrow_and_update() {
-                Readiness::Ready => return Ok(()),
-                Readiness::Failed(e) => return Err(StartError::WarmUp(e.clone())),
-                Readiness::Starting => {}
+                Phase::Serving => return Ok(()),
+                Phase::Failed(e) => return Err(StartError::WarmUp(e.clone())),
+                Phase::Draining => {
+                    return Err(StartError::WarmUp("the server began draining".into()))
+                }
+                Phase::Starting => {}
             }
             if rx.changed().await.is_err() {
                 return Err(StartError::WarmUp("warm-up task ended".into()));
@@ -372,13 +404,11 @@ impl RunningServer {
     /// NOT_SERVING, end open streams once their in-flight requests are answered, and dispatch
     /// everything queued without waiting for batches to fill. Listeners stay open.
     pub async fn begin_drain(&self) {
-        if self.shared.admission.is_draining() {
+        if !self.shared.lifecycle.drain() {
             return;
         }
         tracing::info!("draining: admitting nothing new");
-        self.shared.admission.start_draining();
         set_health(&self.health, ServingStatus::NotServing).await;
-        let _ = self.drain_tx.send(true);
         self.shared.queue.flush();
     }
 
