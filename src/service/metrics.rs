@@ -3,6 +3,12 @@
 //! Prometheus histograms, aggregatable across pods), and a small `/metrics` HTTP endpoint on its
 //! own port that answers 404 for every other path (it is no health endpoint). Atomic mirrors of
 //! the key counters feed [`StatsSnapshot`] for tests and logs.
+//!
+//! The endpoint is ours rather than the exporter's `http-listener` (not compiled in): that one
+//! binds its own socket inside `build()` and never reports the bound address, so a server on
+//! port 0 (every integration test, any ephemeral deployment) could not say where its metrics
+//! are, and it answers every path; here the listener is bound with the gRPC one at start, its
+//! errors are start errors, and `RunningServer::metrics_addr` is the real port.
 
 use super::error::RejectReason;
 use metrics::{Counter, Gauge, Histogram, Key, Label, Metadata, Recorder};
