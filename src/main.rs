@@ -64,6 +64,10 @@ struct ServeArgs {
     /// workers x threads-per-worker is clamped to the available cores.
     #[arg(long, env = "MAKEGNN_THREADS_PER_WORKER")]
     threads_per_worker: Option<usize>,
+    /// Keep every pair single-threaded. By default, with several workers, a pair that arrives
+    /// alone (nothing else queued or computing) runs on all the workers' threads.
+    #[arg(long, env = "MAKEGNN_NO_SPREAD")]
+    no_spread: bool,
     /// Most keypoints per image.
     #[arg(long, env = "MAKEGNN_MAX_KEYPOINTS", default_value_t = Limits::default().max_keypoints_per_image)]
     max_keypoints: usize,
@@ -262,6 +266,7 @@ fn serve(a: ServeArgs) -> ExitCode {
         workers: a.workers,
         threads_per_worker: a.threads_per_worker,
         cores: None,
+        spread: !a.no_spread,
         limits: Limits {
             max_keypoints_per_image: a.max_keypoints,
             max_queued_keypoints: a.max_queued_keypoints,

@@ -600,3 +600,46 @@ async fn reflection_v1_and_v1alpha_list_the_services() {
     }
     t.server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lone_pairs_spread_over_the_cores_bit_for_bit() {
+    let cases = Cases::load(MODEL);
+    for spread in [true, false] {
+        let mut cfg = test_config();
+        cfg.workers = Some(2);
+        cfg.spread = spread;
+        let t = TestServer::start(cfg).await;
+        let names = case_names(&cases);
+        // One at a time: each arrives alone.
+        let mut c = t.client().await;
+        for name in &names {
+            let k = case(&t.model, &cases, name, name, false);
+            let r = c.match_pair(k.request.clone()).await.expect("answered");
+            assert_same(&format!("{name} alone (spread {spread})"), &r, &k.expected);
+        }
+        let alone = t.server.stats().spread;
+        assert_eq!(alone, if spread { names.len() as u64 } else { 0 });
+        // Many at once: single-threaded beside each other, same answers.
+        let mut calls = Vec::new();
+        for round in 0..3 {
+            for name in &names {
+                let k = case(&t.model, &cases, name, &format!("{name}-{round}"), false);
+                let mut c = t.client().await;
+                calls.push(tokio::spawn(async move {
+                    let r = c.match_pair(k.request.clone()).await;
+                    (k, r)
+                }));
+            }
+        }
+        for h in calls {
+            let (k, r) = h.await.unwrap();
+            assert_same(&k.name, &r.expect("answered"), &k.expected);
+        }
+        let m = t.scrape().await;
+        assert_eq!(
+            metric(&m, "makegnn_spread_forwards_total"),
+            Some(t.server.stats().spread as f64)
+        );
+        t.server.shutdown().await;
+    }
+}

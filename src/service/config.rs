@@ -106,6 +106,9 @@ pub struct ServeConfig {
     pub threads_per_worker: Option<usize>,
     /// Cores to plan for; `None`: `std::thread::available_parallelism()`.
     pub cores: Option<usize>,
+    /// Work-conserving parallelism: with more than one worker, a pair that arrives alone runs
+    /// on all the workers' threads (bit-identical output; `service::worker` explains the rule).
+    pub spread: bool,
     pub limits: Limits,
     /// How long a shutdown may take to finish queued and in-flight work.
     pub drain_timeout: Duration,
@@ -130,6 +133,7 @@ impl Default for ServeConfig {
             workers: None,
             threads_per_worker: None,
             cores: None,
+            spread: true,
             limits: Limits::default(),
             drain_timeout: Duration::from_secs(30),
             max_connection_age: None,

@@ -40,6 +40,7 @@ pub const SKIPPED: &str = "makegnn_skipped_total";
 pub const PAIRS: &str = "makegnn_pairs_computed_total";
 pub const BUILD_INFO: &str = "makegnn_build_info";
 pub const WORKER_PANICS: &str = "makegnn_worker_panics_total";
+pub const SPREAD: &str = "makegnn_spread_forwards_total";
 pub const AUTH_FAILURES: &str = "makegnn_auth_failures_total";
 
 /// The gRPC codes counted in `makegnn_requests_total{code}`.
@@ -76,6 +77,8 @@ pub struct StatsSnapshot {
     pub batches: u64,
     /// Engine panics caught by a worker (each failed one request with INTERNAL).
     pub worker_panics: u64,
+    /// Pairs that arrived alone and ran on every core (work-conserving parallelism).
+    pub spread: u64,
     /// Requests refused UNAUTHENTICATED (missing or wrong bearer token).
     pub auth_failures: u64,
 }
@@ -91,6 +94,7 @@ struct Mirror {
     in_flight: AtomicU64,
     batches: AtomicU64,
     worker_panics: AtomicU64,
+    spread: AtomicU64,
     auth_failures: AtomicU64,
 }
 
@@ -109,6 +113,7 @@ pub struct Metrics {
     skipped_deadline: Counter,
     pairs: Counter,
     worker_panics: Counter,
+    spread: Counter,
     auth_failures: Counter,
     mirror: Mirror,
 }
@@ -195,6 +200,11 @@ impl Metrics {
             "engine panics caught by a worker (the request got INTERNAL)".into(),
         );
         recorder.describe_counter(
+            SPREAD.into(),
+            None,
+            "pairs that arrived alone and ran on every core of the worker layout".into(),
+        );
+        recorder.describe_counter(
             AUTH_FAILURES.into(),
             None,
             "requests refused UNAUTHENTICATED (missing or wrong bearer token)".into(),
@@ -239,6 +249,8 @@ impl Metrics {
         pairs.absolute(0);
         let worker_panics = recorder.register_counter(&Key::from_name(WORKER_PANICS), &META);
         worker_panics.absolute(0);
+        let spread = recorder.register_counter(&Key::from_name(SPREAD), &META);
+        spread.absolute(0);
         let auth_failures = recorder.register_counter(&Key::from_name(AUTH_FAILURES), &META);
         auth_failures.absolute(0);
         let queue_depth = recorder.register_gauge(&Key::from_name(QUEUE_DEPTH), &META);
@@ -259,6 +271,7 @@ impl Metrics {
             skipped_deadline,
             pairs,
             worker_panics,
+            spread,
             auth_failures,
             handle,
             mirror: Mirror::default(),
@@ -288,6 +301,7 @@ impl Metrics {
             in_flight: g(&m.in_flight),
             batches: g(&m.batches),
             worker_panics: g(&m.worker_panics),
+            spread: g(&m.spread),
             auth_failures: g(&m.auth_failures),
         }
     }
@@ -319,6 +333,11 @@ impl Metrics {
     pub fn on_batch(&self, size: usize) {
         self.mirror.batches.fetch_add(1, Ordering::AcqRel);
         self.batch_size.record(size as f64);
+    }
+
+    pub fn on_spread(&self) {
+        self.mirror.spread.fetch_add(1, Ordering::AcqRel);
+        self.spread.increment(1);
     }
 
     pub fn on_worker_panic(&self) {

@@ -196,6 +196,11 @@ impl Queue {
         self.aborted.load(Ordering::Acquire)
     }
 
+    /// No request is waiting (a worker may still be computing).
+    pub fn is_empty(&self) -> bool {
+        self.lock().jobs.is_empty()
+    }
+
     /// Drop cancelled jobs and answer expired ones, anywhere in the queue.
     fn purge(&self, st: &mut State, now: Instant) {
         if !st.jobs.iter().any(|j| j.cancelled() || j.expired(now)) {

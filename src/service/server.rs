@@ -131,6 +131,7 @@ pub async fn start_with_backend(
         PoolLayout {
             workers: threads.workers,
             threads_per_worker: threads.threads_per_worker,
+            spread: cfg.spread,
             warmup_keypoints: cfg.warmup_keypoints,
         },
         Arc::clone(&model),

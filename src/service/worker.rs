@@ -9,6 +9,13 @@
 //! inside the engine fails only that request (INTERNAL): the worker's state (workspace and rayon
 //! pool, which the panic may have left half-written) is replaced by a new one and the worker takes
 //! the next job; everything else queued or in flight is untouched.
+//!
+//! Work-conserving parallelism ([`Spread`]): with several single-threaded workers, a pair that
+//! arrives alone (nothing else queued, no other worker computing) runs on one pool holding all
+//! the layout's threads, so a lone request gets every core; while it runs, other workers wait
+//! for it before starting theirs (two pools busy at once on the same cores collapse), and as
+//! soon as requests queue up each runs single-threaded beside the others. Outputs do not depend
+//! on the thread count, so a pair's answer is bit-identical either way.
 
 use super::backend::Backend;
 use super::error::ServiceError;
@@ -17,7 +24,7 @@ use super::queue::{Batch, Job, JobResult, Queue};
 use crate::engine::{EngineError, ImageInput, Model, Workspace};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc;
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
@@ -30,6 +37,78 @@ impl std::fmt::Debug for WorkerPool {
         f.debug_struct("WorkerPool")
             .field("workers", &self.handles.len())
             .finish()
+    }
+}
+
+/// The shared wide pool and who is computing (see the module docs).
+pub struct Spread {
+    pool: rayon::ThreadPool,
+    state: Mutex<SpreadState>,
+    cv: Condvar,
+}
+
+#[derive(Default)]
+struct SpreadState {
+    /// Workers computing single-threaded.
+    narrow: usize,
+    /// A worker is computing on the wide pool.
+    wide: bool,
+}
+
+/// How one pair runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Width {
+    Narrow,
+    Wide,
+}
+
+impl std::fmt::Debug for Spread {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Spread")
+            .field("threads", &self.pool.current_num_threads())
+            .finish()
+    }
+}
+
+impl Spread {
+    fn new(threads: usize) -> Result<Spread, rayon::ThreadPoolBuildError> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("makegnn-wide-t{i}"))
+            .build()?;
+        Ok(Spread {
+            pool,
+            state: Mutex::new(SpreadState::default()),
+            cv: Condvar::new(),
+        })
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, SpreadState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Wide when `alone` (the pair's batch is the only work queued) and nobody else computes;
+    /// otherwise narrow, after any wide forward has ended.
+    fn begin(&self, alone: bool) -> Width {
+        let mut st = self.lock();
+        if alone && st.narrow == 0 && !st.wide {
+            st.wide = true;
+            return Width::Wide;
+        }
+        while st.wide {
+            st = self.cv.wait(st).unwrap_or_else(|e| e.into_inner());
+        }
+        st.narrow += 1;
+        Width::Narrow
+    }
+
+    fn end(&self, width: Width) {
+        let mut st = self.lock();
+        match width {
+            Width::Wide => st.wide = false,
+            Width::Narrow => st.narrow -= 1,
+        }
+        self.cv.notify_all();
     }
 }
 
@@ -145,14 +224,20 @@ fn abandon(job: Job, source: &Queue, metrics: &Metrics, stage: &'static str) {
 fn run_batch(
     backend: &dyn Backend,
     st: &mut WorkerState,
+    spread: Option<&Spread>,
     metrics: &Metrics,
     source: &Queue,
     batch: Batch,
 ) {
     let size = batch.jobs.len();
     for job in batch.jobs {
+        // A lone pair may take every core; otherwise wait out a wide forward (see Spread).
+        let width = spread.map(|sp| (sp, sp.begin(size == 1 && source.is_empty())));
         let start = Instant::now();
         if unwanted(&job, source, start) {
+            if let Some((sp, w)) = width {
+                sp.end(w);
+            }
             abandon(job, source, metrics, "before compute");
             continue;
         }
@@ -162,8 +247,19 @@ fn run_batch(
         let stop = || unwanted(&job, source, Instant::now());
         let res = catch_unwind(AssertUnwindSafe(|| {
             let ws = &mut st.ws;
-            st.pool.install(|| backend.forward(ws, &a, &b, opts, &stop))
+            match width {
+                Some((sp, Width::Wide)) => {
+                    sp.pool.install(|| backend.forward(ws, &a, &b, opts, &stop))
+                }
+                _ => st.pool.install(|| backend.forward(ws, &a, &b, opts, &stop)),
+            }
         }));
+        if let Some((sp, w)) = width {
+            sp.end(w);
+            if w == Width::Wide {
+                metrics.on_spread();
+            }
+        }
         let compute = start.elapsed();
         let answer = match res {
             Ok(Err(EngineError::Interrupted)) => {
@@ -216,6 +312,9 @@ fn run_batch(
 pub struct PoolLayout {
     pub workers: usize,
     pub threads_per_worker: usize,
+    /// Run a pair that arrives alone on all `workers x threads_per_worker` threads (with more
+    /// than one worker).
+    pub spread: bool,
     /// Keypoints per image of each worker's warm-up forward (0: none).
     pub warmup_keypoints: usize,
 }
@@ -235,16 +334,25 @@ impl WorkerPool {
         let PoolLayout {
             workers,
             threads_per_worker,
+            spread,
             warmup_keypoints,
         } = layout;
+        let spread = if spread && workers > 1 {
+            let sp = Spread::new(workers * threads_per_worker)
+                .map_err(|e| std::io::Error::other(format!("wide thread pool: {e}")))?;
+            Some(Arc::new(sp))
+        } else {
+            None
+        };
         let mut handles = Vec::with_capacity(workers);
         for w in 0..workers {
-            let (model, backend, queue, metrics, ready) = (
+            let (model, backend, queue, metrics, ready, spread) = (
                 Arc::clone(&model),
                 Arc::clone(&backend),
                 Arc::clone(&queue),
                 Arc::clone(&metrics),
                 ready.clone(),
+                spread.clone(),
             );
             let h = std::thread::Builder::new()
                 .name(format!("makegnn-worker-{w}"))
@@ -276,7 +384,14 @@ impl WorkerPool {
                         // keeps the worker alive should anything else in it panic (the batch's
                         // unanswered jobs are dropped, their handlers answer INTERNAL).
                         let r = catch_unwind(AssertUnwindSafe(|| {
-                            run_batch(backend.as_ref(), &mut st, &metrics, &queue, batch)
+                            run_batch(
+                                backend.as_ref(),
+                                &mut st,
+                                spread.as_deref(),
+                                &metrics,
+                                &queue,
+                                batch,
+                            )
                         }));
                         if let Err(p) = r {
                             metrics.on_worker_panic();

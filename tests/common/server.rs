@@ -33,6 +33,7 @@ pub fn test_config() -> ServeConfig {
         workers: Some(1),
         threads_per_worker: Some(1),
         cores: Some(2),
+        spread: true,
         limits: Limits::default(),
         drain_timeout: Duration::from_secs(20),
         max_connection_age: None,
