@@ -8,7 +8,10 @@
 #     loadtest/bench.sh                    # about 8 minutes after the build, on 2 cores
 #
 # Knobs (environment): PYTHON (default python3; the training venv of train/README.md has torch, numpy,
-# matplotlib), WEIGHTS, KEYPOINTS (1024), PAIRS (16 distinct pairs), DURATION (20s per run),
+# matplotlib, opencv), WEIGHTS, KEYPOINTS (1024), PAIRS (16 distinct pairs), FEATURES (synthetic:
+# RootSIFT-like pairs with known matches; real: OpenCV RootSIFT of the REAL_IMAGES photos, each
+# paired with PAIRS / images random homographic warps of itself, so matches are still checked;
+# its section and plots go beside the synthetic ones), REAL_IMAGES (the ../shared/data/dev photos), DURATION (20s per run),
 # WARMUP (3s), OVERLOAD_WARMUP (15s, for runs above the peak so the queue fills first),
 # CONCURRENCY ("1 2 4 8 16"), RATES ("25 50 80 100 110 150", % of peak), TORCH_SECONDS (30),
 # PORT (50051), METRICS_PORT (9464), CLIENT_NICE (10: the load generator's nice level), SERVER_ARGS (extra `makegnn serve` flags), OUT (results
@@ -22,6 +25,8 @@ PYTHON=${PYTHON:-python3}
 WEIGHTS=${WEIGHTS:-weights/makegnn_rootsift.safetensors}
 KEYPOINTS=${KEYPOINTS:-1024}
 PAIRS=${PAIRS:-16}
+FEATURES=${FEATURES:-synthetic}
+REAL_IMAGES=${REAL_IMAGES:-"../shared/data/dev/graf/graf1.png ../shared/data/dev/graf/graf3.png ../shared/data/dev/motorcycle_stereo/motorcycle_left.png ../shared/data/dev/motorcycle_stereo/motorcycle_right.png $(ls ../shared/data/dev/tum_fr3_office/*.png 2>/dev/null | awk 'NR % 4 == 1' | head -4 | tr '\n' ' ')"}
 DURATION=${DURATION:-20s}
 WARMUP=${WARMUP:-3s}
 OVERLOAD_WARMUP=${OVERLOAD_WARMUP:-15s}
@@ -38,7 +43,7 @@ METRICS=http://127.0.0.1:$METRICS_PORT/metrics
 LT=${LT:-target/release/makegnn-loadtest}
 MAKEGNN=${MAKEGNN:-target/release/makegnn}
 DOC=${DOC:-docs/benchmarks.md}
-IMG=${IMG:-docs/img}
+if [ "$FEATURES" = real ]; then IMG=${IMG:-docs/img/real}; SECTION=load-real; else IMG=${IMG:-docs/img}; SECTION=load; fi
 mkdir -p "$OUT" "$IMG"
 log() { printf '\n== %s\n' "$*" >&2; }
 
@@ -53,8 +58,20 @@ if [ "${ENGINE_BENCH:-0}" = 1 ]; then
 fi
 
 PAIRS_FILE=$OUT/pairs.mkgp
-log "exporting $PAIRS synthetic pairs of $KEYPOINTS keypoints"
-$LT export --weights "$WEIGHTS" --keypoints "$KEYPOINTS" --pairs "$PAIRS" --out "$PAIRS_FILE"
+case $FEATURES in
+  synthetic)
+    log "exporting $PAIRS synthetic pairs of $KEYPOINTS keypoints"
+    $LT export --weights "$WEIGHTS" --keypoints "$KEYPOINTS" --pairs "$PAIRS" --out "$PAIRS_FILE"
+    FEATURES_TEXT="synthetic (RootSIFT-like, 80% overlap)" ;;
+  real)
+    # shellcheck disable=SC2086
+    set -- $REAL_IMAGES
+    per=$(( (PAIRS + $# - 1) / $# ))
+    log "RootSIFT of $# photos, $per warps each, $KEYPOINTS keypoints"
+    "$PYTHON" loadtest/extract_features.py "$@" --keypoints "$KEYPOINTS" --per-image "$per" --out "$PAIRS_FILE"
+    FEATURES_TEXT="real RootSIFT (OpenCV SIFT of $# photos: $(for f in "$@"; do basename "$f"; done | tr '\n' ' ' | sed 's/ $//'); each paired with $per random homographic warps of itself)" ;;
+  *) echo "FEATURES must be synthetic or real" >&2; exit 2 ;;
+esac
 COMMON=(--features "$PAIRS_FILE" -q)
 
 log "engine-only baseline (server's default worker layout)"
@@ -105,9 +122,9 @@ log "PyTorch reference ($TORCH_SECONDS s, 2 threads)"
 "$PYTHON" loadtest/torch_reference.py --weights "$WEIGHTS" --pairs "$PAIRS_FILE" --threads 2 \
   --duration "$TORCH_SECONDS" --rust-matches "$OUT/rust_matches.json" --json "$OUT/torch.json"
 
-"$PYTHON" - "$OUT" "$PEAK" "$SERVER_CMD" "$KEYPOINTS" "$PAIRS" "$CLIENT_NICE" <<'PY'
+"$PYTHON" - "$OUT" "$PEAK" "$SERVER_CMD" "$KEYPOINTS" "$PAIRS" "$CLIENT_NICE" "$FEATURES_TEXT" "$WEIGHTS" <<'PY'
 import datetime, json, os, subprocess, sys
-out, peak, cmd, kp, pairs, client_nice = sys.argv[1:7]
+out, peak, cmd, kp, pairs, client_nice, features, weights = sys.argv[1:9]
 cpu = "?"
 try:
     for line in open("/proc/cpuinfo"):
@@ -118,15 +135,15 @@ except OSError:
 commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
 json.dump({"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
            "commit": commit, "cpu": cpu, "cores": os.cpu_count(), "peak": float(peak),
-           "server_cmd": cmd.strip(), "keypoints": int(kp), "pairs": int(pairs), "features": "synthetic",
-           "client_nice": int(client_nice)},
+           "server_cmd": cmd.strip(), "keypoints": int(kp), "pairs": int(pairs), "features": features,
+           "weights": weights, "client_nice": int(client_nice)},
           open(os.path.join(out, "meta.json"), "w"), indent=2)
 PY
 
 log "plots and $DOC"
 "$PYTHON" loadtest/plot.py "$OUT" --out "$IMG"
 set +e
-"$PYTHON" loadtest/report.py "$OUT" --doc "$DOC" --img "$IMG"
+"$PYTHON" loadtest/report.py "$OUT" --doc "$DOC" --img "$IMG" --section "$SECTION"
 status=$?
 case $OUT in /*) echo "results: $OUT" ;; *) echo "results: $ROOT/$OUT" ;; esac
 exit $status

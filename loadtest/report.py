@@ -1,10 +1,11 @@
-"""Write the load section of docs/benchmarks.md from a bench.sh results directory and print the
-issue-5 checks with PASS/FAIL (exit status 1 when a check fails or lacks data).
+"""Write a load section of docs/benchmarks.md from a bench.sh results directory and print the
+load checks with PASS/FAIL (exit status 1 when a check fails or lacks data).
 
-    python loadtest/report.py RESULTS_DIR [--doc docs/benchmarks.md] [--img docs/img]
+    python loadtest/report.py RESULTS_DIR [--doc docs/benchmarks.md] [--img docs/img] [--section load]
 
-The section sits between `<!-- load:begin -->` and `<!-- load:end -->`; the rest of the file is
-kept (the file is created when missing).
+The section sits between `<!-- NAME:begin -->` and `<!-- NAME:end -->` (`load` for synthetic
+features, `load-real` for real ones); the rest of the file is kept (the file is created when
+missing). Plots are linked when they exist in --img.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from results import load_results  # noqa: E402
 
-BEGIN, END = "<!-- load:begin -->", "<!-- load:end -->"
 EQUAL_MATCHES_MIN = 0.99  # fraction of matched keypoints with the identical match
 
 
@@ -91,13 +91,16 @@ def acc(j):
     return fmt(a and a.get("precision"), 3)
 
 
-def section(r, results, peak, img_rel):
+def section(r, results, peak, img_rel, name="load", img_dir="docs/img"):
     m = r["meta"]
-    L = [BEGIN, "## Load test", ""]
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    title = "## Load test" if name == "load" else "## Load test on real RootSIFT features"
+    L = [begin, title, ""]
     L.append(f"Written by `loadtest/bench.sh` on {m.get('date', '?')} (commit `{m.get('commit', '?')}`), "
              f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores; server `{m.get('server_cmd', '?')}`; "
-             f"{m.get('keypoints', '?')} keypoints per image, {m.get('features', 'synthetic')} features "
-             f"(RootSIFT-like, 80% overlap), {m.get('pairs', '?')} distinct pairs; the load generator runs on "
+             f"weights `{m.get('weights', 'weights/makegnn_rootsift.safetensors')}`; "
+             f"{m.get('keypoints', '?')} keypoints per image, {m.get('features', 'synthetic (RootSIFT-like, 80% overlap)')} features, "
+             f"{m.get('pairs', '?')} distinct pairs; the load generator runs on "
              f"the same cores at nice {m.get('client_nice', 0)}. Raw JSON: `{r['dir']}`.")
     L.append("")
     L.append("### Checks")
@@ -148,9 +151,10 @@ def section(r, results, peak, img_rel):
                    ("latency_vs_load.png", "Latency vs load"),
                    ("engine_latency_vs_keypoints.png", "Engine latency vs keypoints, MaKeGNN vs SuperGlue config"),
                    ("peak_memory_vs_keypoints.png", "Peak memory vs keypoints")):
-        L.append(f"![{cap}]({img_rel}/{f})")
-        L.append("")
-    L.append(END)
+        if os.path.exists(os.path.join(img_dir, f)):
+            L.append(f"![{cap}]({img_rel}/{f})")
+            L.append("")
+    L.append(end)
     return "\n".join(L)
 
 
@@ -159,18 +163,20 @@ def main() -> None:
     ap.add_argument("results")
     ap.add_argument("--doc", default="docs/benchmarks.md")
     ap.add_argument("--img", default="docs/img")
+    ap.add_argument("--section", default="load", help="marker name: <!-- NAME:begin --> ... <!-- NAME:end -->")
     args = ap.parse_args()
     r = load_results(args.results)
     results, peak = checks(r)
     img_rel = os.path.relpath(args.img, os.path.dirname(os.path.abspath(args.doc)) or ".")
-    sec = section(r, results, peak, img_rel)
+    sec = section(r, results, peak, img_rel, args.section, args.img)
+    begin, end = f"<!-- {args.section}:begin -->", f"<!-- {args.section}:end -->"
     text = ""
     if os.path.exists(args.doc):
         with open(args.doc) as f:
             text = f.read()
-    if BEGIN in text and END in text:
-        pre, rest = text.split(BEGIN, 1)
-        post = rest.split(END, 1)[1]
+    if begin in text and end in text:
+        pre, rest = text.split(begin, 1)
+        post = rest.split(end, 1)[1]
         text = pre + sec + post
     else:
         text = (text.rstrip() + "\n\n" if text else "# Benchmarks\n\n") + sec + "\n"
