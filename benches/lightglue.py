@@ -71,6 +71,7 @@ def summarise(rows, key="err"):
     auc_h = E.auc([r[key] for r in h], [3.0])[0] * 100 if h else float("nan")
     return {
         "ms": float(np.median([r["ms"] for r in rows])),
+        "kpts": float(np.mean([r["kpts"] for r in rows])),
         "matches": float(np.mean([r["matches"] for r in rows])),
         "precision": 100 * float(np.mean([r["precision"] for r in rows])),
         "auc_pose": auc_p, "auc_h": auc_h,
@@ -133,18 +134,21 @@ def main() -> None:
                 size0 = tuple(fa0["image_size"][0].tolist())
                 size1 = tuple(fa1["image_size"][0].tolist())
                 r = metrics(gt, k0, k1, size0, size1, m0)
-                results.setdefault((f"ALIKED + LightGlue ({mode})", n), []).append({**r, "ms": 1000 * dt, "kind": kind})
+                results.setdefault((f"ALIKED + LightGlue ({mode})", n), []).append(
+                    {**r, "ms": 1000 * dt, "kind": kind, "kpts": (len(k0) + len(k1)) / 2})
             (k0, d0, s0, z0), (k1, d1, s1, z1) = cache_s[p0], cache_s[p1]
             t = time.perf_counter()
             res = client.match(k0, d0, z0, k1, d1, z1, keypoint_scores0=s0, keypoint_scores1=s1)
             dt = time.perf_counter() - t
             r = metrics(gt, k0, k1, z0, z1, res.matches0.astype(np.int64))
-            results.setdefault(("RootSIFT + MaKeGNN (this service)", n), []).append({**r, "ms": 1000 * dt, "kind": kind})
+            results.setdefault(("RootSIFT + MaKeGNN (this service)", n), []).append(
+                {**r, "ms": 1000 * dt, "kind": kind, "kpts": (len(k0) + len(k1)) / 2})
             t = time.perf_counter()
             m0 = E.nn_match(d0, d1, 0.8, False)
             dt = time.perf_counter() - t
             r = metrics(gt, k0, k1, z0, z1, np.asarray(m0, np.int64))
-            results.setdefault(("RootSIFT + NN ratio 0.8 (numpy)", n), []).append({**r, "ms": 1000 * dt, "kind": kind})
+            results.setdefault(("RootSIFT + NN ratio 0.8 (numpy)", n), []).append(
+                {**r, "ms": 1000 * dt, "kind": kind, "kpts": (len(k0) + len(k1)) / 2})
             print(f"{n} {name}: done", file=sys.stderr)
         extract_s[n] = (1000 * float(np.median(ta)), 1000 * float(np.median(ts)))
 
@@ -161,11 +165,11 @@ def main() -> None:
              f"time measured at the client including gRPC. Matching time only: extraction per image "
              + ", ".join(f"{n}: ALIKED {a:.0f} ms, RootSIFT {s:.0f} ms" for n, (a, s) in extract_s.items()) + ".")
     L.append("")
-    L.append("| keypoints | method | matching ms / pair (median) | matches / pair | precision % | pose AUC@10deg | homography AUC@3px |")
-    L.append("|---|---|---|---|---|---|---|")
+    L.append("| keypoints | method | keypoints / image (mean) | matching ms / pair (median) | matches / pair | precision % | pose AUC@10deg | homography AUC@3px |")
+    L.append("|---|---|---|---|---|---|---|---|")
     for (method, n), rows in results.items():
         s = summarise(rows)
-        L.append(f"| {n} | {method} | {s['ms']:.0f} | {s['matches']:.0f} | {s['precision']:.1f} | {s['auc_pose']:.1f} | {s['auc_h']:.1f} |")
+        L.append(f"| {n} | {method} | {s['kpts']:.0f} | {s['ms']:.0f} | {s['matches']:.0f} | {s['precision']:.1f} | {s['auc_pose']:.1f} | {s['auc_h']:.1f} |")
     L.append("")
     for n in args.sizes:
         ours = summarise(results[("RootSIFT + MaKeGNN (this service)", n)])["ms"]

@@ -91,6 +91,12 @@ def acc(j):
     return fmt(a and a.get("precision"), 3)
 
 
+def raw_json(d: str) -> str:
+    """Where the raw results are, as a repository path (never a path of this machine)."""
+    rel = os.path.relpath(os.path.abspath(d), os.getcwd())
+    return f"`{rel}`" if not rel.startswith("..") and not os.path.isabs(rel) else "the run's results directory (`OUT`, not committed)"
+
+
 def section(r, results, peak, img_rel, name="load", img_dir="docs/img"):
     m = r["meta"]
     begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
@@ -101,7 +107,7 @@ def section(r, results, peak, img_rel, name="load", img_dir="docs/img"):
              f"weights `{m.get('weights', 'weights/makegnn_rootsift.safetensors')}`; "
              f"{m.get('keypoints', '?')} keypoints per image, {m.get('features', 'synthetic (RootSIFT-like, 80% overlap)')} features, "
              f"{m.get('pairs', '?')} distinct pairs; the load generator runs on "
-             f"the same cores at nice {m.get('client_nice', 0)}. Raw JSON: `{r['dir']}`.")
+             f"the same cores at nice {m.get('client_nice', 0)}. Raw JSON: {raw_json(r['dir'])}.")
     L.append("")
     L.append("### Checks")
     L.append("")
