@@ -92,16 +92,7 @@ pub fn plan_request(
     limits: &Limits,
     req: &proto::MatchRequest,
 ) -> Result<Plan, ServiceError> {
-    if req.id.len() > limits.max_id_bytes {
-        return Err(ServiceError::invalid(
-            "id",
-            format!(
-                "{} bytes exceed the limit of {}",
-                req.id.len(),
-                limits.max_id_bytes
-            ),
-        ));
-    }
+    check_id(&req.id, limits)?;
     let n0 = keypoint_count("image0", req.image0.as_ref(), limits)?;
     let n1 = keypoint_count("image1", req.image1.as_ref(), limits)?;
     let options = decode_options(model.default_options(), req.options.as_ref(), limits)?;
@@ -119,6 +110,21 @@ pub fn plan_request(
         ));
     }
     Ok(Plan { options, cost })
+}
+
+/// A request id within the length limit.
+fn check_id(id: &str, limits: &Limits) -> Result<(), ServiceError> {
+    if id.len() > limits.max_id_bytes {
+        return Err(ServiceError::invalid(
+            "id",
+            format!(
+                "{} bytes exceed the limit of {}",
+                id.len(),
+                limits.max_id_bytes
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Keypoints of one image: present, (x, y) pairs, within the per-image limit.
@@ -278,16 +284,7 @@ pub fn plan_one_to_many(
     limits: &Limits,
     req: &proto::OneToManyRequest,
 ) -> Result<Vec<Plan>, ServiceError> {
-    if req.id.len() > limits.max_id_bytes {
-        return Err(ServiceError::invalid(
-            "id",
-            format!(
-                "{} bytes exceed the limit of {}",
-                req.id.len(),
-                limits.max_id_bytes
-            ),
-        ));
-    }
+    check_id(&req.id, limits)?;
     let k = req.references.len();
     let most = limits.max_references.min(limits.max_queued_requests);
     if k == 0 || k > most {

@@ -116,13 +116,8 @@ impl Shared {
         }
     }
 
-    /// One request through validate -> admit -> queue -> (worker) -> response.
-    async fn run_one(
-        &self,
-        req: proto::MatchRequest,
-        deadline: Option<Instant>,
-    ) -> Result<proto::MatchResponse, ServiceError> {
-        let res = self.run_one_inner(req, deadline).await;
+    /// Count a failed call's rejection reason (if it is one) and log it.
+    fn counted<T>(&self, res: Result<T, ServiceError>) -> Result<T, ServiceError> {
         if let Err(e) = &res {
             if let Some(r) = reject_reason(e) {
                 self.metrics.on_rejected(r);
@@ -130,6 +125,46 @@ impl Shared {
             tracing::debug!(error = %e, "request failed");
         }
         res
+    }
+
+    /// A queued job's answer, or DEADLINE_EXCEEDED once `deadline` passes (dropping `rx` makes
+    /// the worker skip the job), or why the worker pool dropped it.
+    async fn await_result(
+        &self,
+        rx: oneshot::Receiver<Result<JobResult, ServiceError>>,
+        deadline: Option<Instant>,
+        queued_at: Instant,
+    ) -> Result<JobResult, ServiceError> {
+        let answer = match deadline {
+            None => rx.await,
+            Some(d) => {
+                tokio::select! {
+                    r = rx => r,
+                    _ = tokio::time::sleep_until(d.into()) => {
+                        return Err(ServiceError::DeadlineExceeded {
+                            stage: "waiting for the result",
+                            waited_ms: queued_at.elapsed().as_millis() as u64,
+                        });
+                    }
+                }
+            }
+        };
+        answer.map_err(|_| {
+            if self.lifecycle.is_draining() {
+                ServiceError::Draining
+            } else {
+                ServiceError::Internal("the request was dropped by the worker pool".into())
+            }
+        })?
+    }
+
+    /// One request through validate -> admit -> queue -> (worker) -> response.
+    async fn run_one(
+        &self,
+        req: proto::MatchRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::MatchResponse, ServiceError> {
+        self.counted(self.run_one_inner(req, deadline).await)
     }
 
     async fn run_one_inner(
@@ -148,28 +183,7 @@ impl Shared {
         let queued_at = Instant::now();
         let job = Job::new(decoded, permit, deadline, tx, tracing::Span::current());
         self.queue.push(job)?;
-        let answer = match deadline {
-            None => rx.await,
-            Some(d) => {
-                tokio::select! {
-                    r = rx => r,
-                    _ = tokio::time::sleep_until(d.into()) => {
-                        // Dropping `rx` makes the worker skip the job (it is past its deadline).
-                        return Err(ServiceError::DeadlineExceeded {
-                            stage: "waiting for the result",
-                            waited_ms: queued_at.elapsed().as_millis() as u64,
-                        });
-                    }
-                }
-            }
-        };
-        let result = answer.map_err(|_| {
-            if self.lifecycle.is_draining() {
-                ServiceError::Draining
-            } else {
-                ServiceError::Internal("the request was dropped by the worker pool".into())
-            }
-        })??;
+        let result = self.await_result(rx, deadline, queued_at).await?;
         Ok(to_response(id, result))
     }
 
@@ -180,14 +194,7 @@ impl Shared {
         req: proto::OneToManyRequest,
         deadline: Option<Instant>,
     ) -> Result<proto::OneToManyResponse, ServiceError> {
-        let res = self.run_one_to_many_inner(req, deadline).await;
-        if let Err(e) = &res {
-            if let Some(r) = reject_reason(e) {
-                self.metrics.on_rejected(r);
-            }
-            tracing::debug!(error = %e, "request failed");
-        }
-        res
+        self.counted(self.run_one_to_many_inner(req, deadline).await)
     }
 
     async fn run_one_to_many_inner(
@@ -215,28 +222,7 @@ impl Shared {
         }
         let mut results = Vec::with_capacity(pending.len());
         for (pair_id, rx) in pending {
-            let answer = match deadline {
-                None => rx.await,
-                Some(d) => {
-                    tokio::select! {
-                        r = rx => r,
-                        _ = tokio::time::sleep_until(d.into()) => {
-                            // Dropping the receivers makes the workers skip what is left.
-                            return Err(ServiceError::DeadlineExceeded {
-                                stage: "waiting for the results",
-                                waited_ms: queued_at.elapsed().as_millis() as u64,
-                            });
-                        }
-                    }
-                }
-            };
-            let result = answer.map_err(|_| {
-                if self.lifecycle.is_draining() {
-                    ServiceError::Draining
-                } else {
-                    ServiceError::Internal("the request was dropped by the worker pool".into())
-                }
-            })??;
+            let result = self.await_result(rx, deadline, queued_at).await?;
             results.push(to_response(pair_id, result));
         }
         Ok(proto::OneToManyResponse { id, results })

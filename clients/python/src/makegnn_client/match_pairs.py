@@ -163,6 +163,13 @@ class FeatureFile:
         with self._lock:
             return name in self._fd
 
+    def num_keypoints(self, name: str) -> Optional[int]:
+        """Keypoints of an image from the dataset's shape, nothing read (None: no keypoints
+        dataset; `get` reports that)."""
+        with self._lock:
+            g = self._fd[name]
+            return int(g["keypoints"].shape[0]) if "keypoints" in g else None
+
     def get(self, name: str) -> ImageFeatures:
         with self._lock:
             hit = self._cache.get(name)
@@ -556,12 +563,10 @@ def match_pairs(
         # Pairs with an image without keypoints have no matches; hloc still writes them.
         empty: List[int] = []
         work_list: List[int] = []
+        counts = {n: feats.num_keypoints(n) for n in names}
         for i in todo:
             a, b = pairs[i]
-            if len(feats.get(a).keypoints) == 0 or len(feats.get(b).keypoints) == 0:
-                empty.append(i)
-            else:
-                work_list.append(i)
+            (empty if 0 in (counts[a], counts[b]) else work_list).append(i)
 
         targets = resolve_servers(servers, resolve=resolve)
         if not targets:
@@ -569,7 +574,7 @@ def match_pairs(
         log.info("%d pairs to match on %d replicas: %s", len(todo), len(targets), ", ".join(t for t, _ in targets))
         results: "queue.Queue[Outcome]" = queue.Queue()
         for i in empty:
-            n0 = len(feats.get(pairs[i][0]).keypoints)
+            n0 = counts[pairs[i][0]]
             results.put(Outcome(i, result=MatchResult("", np.full(n0, -1, np.int32), np.zeros(0, np.int32),
                                                       np.zeros(n0, np.float32), np.zeros(0, np.float32),
                                                       np.zeros(n0, np.float32), np.zeros(0, np.float32))))
