@@ -191,6 +191,10 @@ fn info(weights: &PathBuf) -> ExitCode {
         "threshold:        {} (default of requests that set none)",
         model.default_options().threshold
     );
+    println!(
+        "prune_threshold:  {} (default of requests that set none; 0: no pruning)",
+        model.default_options().prune_threshold
+    );
     println!("metadata:");
     for (k, v) in &i.metadata {
         println!("  {k} = {v}");

@@ -470,6 +470,7 @@ fn write_seed_corpus() {
                     k: o.k.map(|k| k as u32),
                     return_sampled_indices: f16,
                     sinkhorn_tolerance: None,
+                    prune_threshold: (o.prune_threshold > 0.0).then_some(o.prune_threshold),
                 }),
             };
             let path = dir.join(format!("{}.pb", req.id));

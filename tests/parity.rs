@@ -167,6 +167,34 @@ fn check_model(name: &str, min_cases: usize, score_tol: f64, tie_eps: f32) -> us
                     assert_eq!(idx[s], want, "{tag}: {key}");
                 }
             }
+            for (l, act) in inter.active.iter().enumerate() {
+                for s in 0..2 {
+                    let key = format!("{case}.bcas{l}.active{s}");
+                    let want: Vec<bool> = cases.i64s(&key).iter().map(|&v| v != 0).collect();
+                    assert_eq!(act[s], want, "{tag}: {key}");
+                }
+            }
+            if cases.prune(case).is_some() {
+                assert!(
+                    !inter.active.is_empty(),
+                    "{tag}: pruning case without pruning"
+                );
+                let last = &inter.active[inter.active.len() - 1];
+                for s in 0..2 {
+                    let (mt, sc) = if s == 0 {
+                        (&out.matches0, &out.scores0)
+                    } else {
+                        (&out.matches1, &out.scores1)
+                    };
+                    for (i, &a) in last[s].iter().enumerate() {
+                        assert!(
+                            a || (mt[i] == -1 && sc[i] == 0.0),
+                            "{tag}: pruned point matched"
+                        );
+                    }
+                    assert!(last[s].iter().any(|&a| !a), "{tag}: nothing pruned");
+                }
+            }
             if out.matches0.len() > 1000 {
                 break; // the 10k case: the log-domain fallback is too slow to run twice here
             }

@@ -67,7 +67,7 @@ class Matcher:
         return self.fn(f0, f1)
 
 
-def model_matcher(model: MaKeGNN, ratio: float, threshold: float) -> Matcher:
+def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float = 0.0) -> Matcher:
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) == 0:
             return np.full(len(f0["kpts"]), -1), np.zeros(len(f0["kpts"]), np.float32)
@@ -78,7 +78,7 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float) -> Matcher:
              "size0": torch.tensor([f0["size"]], dtype=torch.float32),
              "size1": torch.tensor([f1["size"]], dtype=torch.float32)}
         with torch.no_grad():
-            out = model(d, ratio=ratio, threshold=threshold)
+            out = model(d, ratio=ratio, threshold=threshold, prune=prune)
         return out["matches0"][0].numpy(), out["mscores0"][0].numpy()
     return Matcher(match, scored=True)
 
@@ -347,11 +347,32 @@ def error_bands(res) -> str:
     return "\n".join(lines)
 
 
-def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0) -> str:
+def _delta_cells(rm, rb, idx, th) -> list[str]:
+    """Method rm minus method rb on the same pairs: precision and each estimator's AUC at th, with
+    the paired-bootstrap interval over the resamples idx."""
+    cells = []
+    for key in ["precision", *[k for k, _ in ESTIMATORS]]:
+        a = np.array([x[key] for x in rm["rows"]], np.float64)
+        c = np.array([x[key] for x in rb["rows"]], np.float64)
+        if key == "precision":
+            est = a.mean() - c.mean()
+            boot = a[idx].mean(1) - c[idx].mean(1)
+        else:
+            est = auc(a, th)[0] - auc(c, th)[0]
+            boot = np.array([auc(a[r], th)[0] - auc(c[r], th)[0] for r in idx])
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        cells.append(f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] "
+                     f"P(>0) {np.mean(boot > 0):.2f}")
+    return cells
+
+
+def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0,
+                  pruned: dict | None = None) -> str:
     """Model minus baseline on the same pairs, with 95% paired-bootstrap intervals (pairs
     resampled with replacement, the same resample for both methods; percentile interval) for
     precision and the AUC at 3 px (homographies) or 10 degrees (poses), each estimator. Sets with
-    fewer than 10 pairs are left out. P(>0) is the share of resamples where the model is ahead."""
+    fewer than 10 pairs are left out. P(>0) is the share of resamples where the model is ahead.
+    ``pruned`` maps a pruned model's label to its full model's: those rows compare the two."""
     rng = np.random.default_rng(seed)
     lines = ["| set | model | baseline | pairs | precision | AUC RANSAC | AUC USAC-MAGSAC |",
              "|---|---|---|---|---|---|---|"]
@@ -365,20 +386,17 @@ def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0) -> str:
         for (s2, m), rm in models.items():
             if s2 != s:
                 continue
-            cells = []
-            for key in ["precision", *[k for k, _ in ESTIMATORS]]:
-                a = np.array([x[key] for x in rm["rows"]], np.float64)
-                c = np.array([x[key] for x in rb["rows"]], np.float64)
-                if key == "precision":
-                    est = a.mean() - c.mean()
-                    boot = a[idx].mean(1) - c[idx].mean(1)
-                else:
-                    est = auc(a, th)[0] - auc(c, th)[0]
-                    boot = np.array([auc(a[r], th)[0] - auc(c[r], th)[0] for r in idx])
-                lo, hi = np.percentile(boot, [2.5, 97.5])
-                cells.append(f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] "
-                             f"P(>0) {np.mean(boot > 0):.2f}")
-            lines.append(f"| {s} | {m} | {b} | {n} | " + " | ".join(cells) + " |")
+            lines.append(f"| {s} | {m} | {b} | {n} | " + " | ".join(_delta_cells(rm, rb, idx, th))
+                         + " |")
+    for (s, m), rm in res.items():
+        full = (pruned or {}).get(m)
+        if full is None or (s, full) not in res or len(rm["rows"]) < 10:
+            continue
+        n = len(rm["rows"])
+        idx = rng.integers(0, n, (resamples, n))
+        th = [3] if rm["kind"] == "H" else [10]
+        lines.append(f"| {s} | {m} | {full} | {n} | "
+                     + " | ".join(_delta_cells(rm, res[(s, full)], idx, th)) + " |")
     return "\n".join(lines)
 
 
@@ -425,6 +443,9 @@ def main() -> None:
                     "must agree, else 0.2, as the service does)")
     ap.add_argument("--sweep", default="0.1,0.3,0.5,0.7",
                     help="further match thresholds reported for the models (same forward pass)")
+    ap.add_argument("--prune", default="",
+                    help="pruning thresholds (docs/model.md \"Pruning\"), e.g. 0.05,0.1: each "
+                    "weights file also runs pruned at each, compared with itself unpruned")
     args = ap.parse_args()
     sweep = [float(x) for x in args.sweep.split(",") if x]
     t = time.time()
@@ -446,8 +467,14 @@ def main() -> None:
             sys.exit(f"the weights files ask for different match thresholds {sorted(own)}: "
                      "pass --threshold")
         args.threshold = own.pop()
+    pruned = {}
     for label, path in specs:
-        methods[label] = model_matcher(load_any(path), args.ratio, min([args.threshold, *sweep]))
+        model = load_any(path)
+        methods[label] = model_matcher(model, args.ratio, min([args.threshold, *sweep]))
+        for tp in [float(x) for x in args.prune.split(",") if x]:
+            pruned[f"{label} prune {tp:g}"] = label
+            methods[f"{label} prune {tp:g}"] = model_matcher(
+                model, args.ratio, min([args.threshold, *sweep]), prune=tp)
     res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)
     if swept:
@@ -458,7 +485,7 @@ def main() -> None:
         table += ("\n\nCorrect and wrong matches per pair, the wrong ones by reprojection error, "
                   "and the share of pairs within 1 / 3 px mean corner error (homography sets):"
                   "\n\n" + bands)
-    deltas = paired_deltas(res, swept)
+    deltas = paired_deltas(res, swept, pruned=pruned)
     if deltas.count("\n") > 1:
         table += ("\n\nModel minus baseline on the same pairs (percentage points), 95% paired "
                   "bootstrap interval over pairs (2000 resamples), AUC at 3 px (homographies) or "

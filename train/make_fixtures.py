@@ -92,16 +92,28 @@ CASES = [
     ("one_point", 40, 33, {"k": 5}, {"same_point": True}),
     ("ratio", 300, 250, {"ratio": 0.2}, {"w": 1024, "h": 300}),
     ("large", 10000, 10000, {"threshold": 0.0}, {}),
+    # Pruning (docs/model.md "Pruning"): thresholds at which the tiny model prunes some points
+    # in every layer; no gamma lies within PRUNE_MARGIN of them.
+    ("prune", 200, 150, {"prune": 0.47}, {}),
+    ("prune_k", 120, 90, {"prune": 0.5, "k": 20, "threshold": 0.05}, {}),
 ]
+PRUNE_CASES = {"prune", "prune_k"}
+PRUNE_MARGIN = 2e-5
 LARGE = {"large"}
 
 
 def run_case(model: MaKeGNN, pair: dict, opts: dict) -> dict:
     data = {k: v[None] for k, v in pair.items()}
     kw = dict(ratio=opts.get("ratio", 128.0 / 2000.0), k=opts.get("k"),
-              sinkhorn_iters=opts.get("sinkhorn_iters", 100), threshold=opts.get("threshold", 0.2))
+              sinkhorn_iters=opts.get("sinkhorn_iters", 100), threshold=opts.get("threshold", 0.2),
+              prune=opts.get("prune", 0.0))
     with torch.no_grad():
-        return model(data, keep=True, **kw)
+        out = model(data, keep=True, **kw)
+    if kw["prune"] > 0:
+        for g0, g1 in out["gammas"]:
+            near = float(torch.cat([g0, g1], 1).sub(kw["prune"]).abs().min())
+            assert near > PRUNE_MARGIN, f"a gamma lies {near} from the pruning threshold"
+    return out
 
 
 def case_tensors(name: str, pair: dict, opts: dict, out: dict, large: bool) -> dict[str, torch.Tensor]:
@@ -114,6 +126,12 @@ def case_tensors(name: str, pair: dict, opts: dict, out: dict, large: bool) -> d
     }
     t[f"{name}.opt"] = torch.tensor([o["threshold"], o["sinkhorn_iters"], o["ratio"], o["k"]],
                                     dtype=torch.float64)
+    if "prune" in opts:
+        t[f"{name}.prune"] = torch.tensor([opts["prune"]], dtype=torch.float64)
+        # The points each image has active after every BCAS layer (0/1).
+        for i, (a0, a1) in enumerate(out["active"]):
+            t[f"{name}.bcas{i}.active0"] = a0.to(torch.int64)
+            t[f"{name}.bcas{i}.active1"] = a1.to(torch.int64)
     for key in ("matches0", "matches1"):
         t[f"{name}.out.{key}"] = out[key][0].to(torch.int64).contiguous()
     for key in ("mscores0", "mscores1", "gamma0", "gamma1"):
@@ -143,7 +161,8 @@ TINY = Config(descriptor_dim=32, heads=4, ica_layers=2, bcas_layers=2,
 MODELS = {
     "tiny_makegnn": (TINY, 6.0, None),
     "tiny_superglue": (Config(descriptor_dim=32, heads=4, ica_layers=3, bcas_layers=0,
-                              encoder_channels=[16, 32], encoder_scores=True), 6.0, None),
+                              encoder_channels=[16, 32], encoder_scores=True), 6.0,
+                       {c[0] for c in CASES} - PRUNE_CASES),
     "tiny_makegnn_sharp": (TINY, 45.0, {"basic", "unequal", "explicit_k", "duplicates",
                                         "one_point", "ratio"}),
 }
@@ -172,7 +191,11 @@ def generate(outdir: str, with_large: bool = True) -> None:
             tensors.update(case_tensors(cname, pair, opts, out, large))
             names.append(cname)
             nm = int((out["matches0"] >= 0).sum())
-            print(f"{mname}/{cname}: M={m} N={n} matches={nm}", file=sys.stderr)
+            act = ""
+            if "active" in out:
+                act = " active after each layer " + ", ".join(
+                    f"{int(a0.sum())}/{int(a1.sum())}" for a0, a1 in out["active"])
+            print(f"{mname}/{cname}: M={m} N={n} matches={nm}{act}", file=sys.stderr)
         save_file(tensors, os.path.join(outdir, f"{mname}_cases.safetensors"),
                   metadata={"cases": json.dumps(names)})
 

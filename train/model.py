@@ -397,10 +397,19 @@ class MaKeGNN(nn.Module):
 
     def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
                 sinkhorn_iters: int = 100, threshold: float = DEFAULT_THRESHOLD,
-                keep: bool = False) -> dict:
+                keep: bool = False, prune: float = 0.0) -> dict:
         """data: kpts0/1 (B, n, 2) pixels, size0/1 (B, 2) = (W, H), desc0/1 (B, n, D),
         optional scores0/1 (B, n). Returns log_P, matches, scores, gammas (per BCAS layer),
-        sampled indices; with keep=True also the intermediate features."""
+        sampled indices; with keep=True also the intermediate features.
+
+        ``prune`` > 0 (inference, B = 1; docs/model.md "Pruning"): after each BCAS layer, a point
+        whose gamma is below ``prune`` is pruned for good, except the top k of its image by gamma:
+        later MKACA layers leave its feature as it is (it still counts in the BCAS statistics
+        and as a key), and it stays out of the optimal matching, unmatched. ``active`` holds
+        each layer's masks of the points still active after it; log_P is over the points active
+        at the end. Everything else has the unpruned shapes."""
+        if prune > 0:
+            return self._forward_pruned(data, ratio, k, sinkhorn_iters, threshold, keep, prune)
         kp0, kp1 = data["kpts0"], data["kpts1"]
         b, m, n = kp0.shape[0], kp0.shape[1], kp1.shape[1]
         out: dict = {"feats": [], "gammas": [], "indices": []}
@@ -463,6 +472,67 @@ class MaKeGNN(nn.Module):
             out["gamma0"] = 1 - log_p[:, :-1, -1].exp()
             out["gamma1"] = 1 - log_p[:, -1, :-1].exp()
         return out
+
+
+    def _forward_pruned(self, data, ratio, k, sinkhorn_iters, threshold, keep, prune) -> dict:
+        kp0, kp1 = data["kpts0"], data["kpts1"]
+        assert kp0.shape[0] == 1, "pruning runs one pair at a time"
+        if len(self.bcas) == 0 or kp0.shape[1] == 0 or kp1.shape[1] == 0:
+            return self.forward(data, ratio, k, sinkhorn_iters, threshold, keep)
+        ns = [kp0.shape[1], kp1.shape[1]]
+        p = [normalize_keypoints(kp0, data["size0"]), normalize_keypoints(kp1, data["size1"])]
+        s = [data.get("scores0"), data.get("scores1")]
+        s = [x if x is not None else kp.new_ones((1, c)) for x, kp, c in zip(s, (kp0, kp1), ns)]
+        f = [self.encode(p[0], data["desc0"], s[0]), self.encode(p[1], data["desc1"], s[1])]
+        out: dict = {"feats": [], "gammas": [], "indices": [], "active": []}
+        if keep:
+            out["enc0"], out["enc1"] = f[0], f[1]
+        for layer in self.ica:
+            f = list(layer(f[0], f[1]))
+            if keep:
+                out["feats"].append(tuple(f))
+        radius = [nms_radius(p[i][0]) for i in range(2)]
+        ks = [num_samples(ns[i], ratio, k) for i in range(2)]
+        alive = [torch.ones(c, dtype=torch.bool) for c in ns]
+        g = [f[0].new_ones((1, ns[0])), f[1].new_ones((1, ns[1]))]
+        for bcas, mkaca in zip(self.bcas, self.mkaca):
+            g = list(bcas(f[0], f[1], g[0], g[1]))
+            out["gammas"].append(tuple(g))
+            for i in range(2):
+                alive[i] &= prune_keep(g[i][0], prune, ks[i])
+            out["active"].append(tuple(a.clone() for a in alive))
+            with torch.no_grad():
+                idx = [sample_matchable(p[i][0], g[i][0], radius[i], ks[i])[None] for i in range(2)]
+            out["indices"].append(tuple(idx))
+            # The reference updates every point and keeps the pruned ones' old features; the
+            # engine computes the intra/inter updates of the active points only.
+            new = mkaca(f[0], f[1], g[0], g[1], idx[0], idx[1])
+            f = [torch.where(alive[i][None, :, None], new[i], f[i]) for i in range(2)]
+            if keep:
+                out["feats"].append(tuple(f))
+        act = [torch.nonzero(a).squeeze(1) for a in alive]
+        log_p = optimal_matching(self.final_proj(f[0][:, act[0]]), self.final_proj(f[1][:, act[1]]),
+                                 self.bin_score, sinkhorn_iters)
+        out["log_p"] = log_p
+        local = extract_matches(log_p, threshold)
+        for i, (a, o) in enumerate([(act[0], act[1]), (act[1], act[0])]):
+            mt = kp0.new_full((1, ns[i]), -1, dtype=torch.long)
+            ms = kp0.new_zeros((1, ns[i]))
+            lm = local[f"matches{i}"][0]
+            mt[0, a] = torch.where(lm >= 0, o[lm.clamp_min(0)], lm)
+            ms[0, a] = local[f"mscores{i}"][0].to(ms.dtype)
+            out[f"matches{i}"], out[f"mscores{i}"] = mt, ms
+        out["gamma0"], out["gamma1"] = g
+        return out
+
+
+def prune_keep(gamma: torch.Tensor, prune: float, k: int) -> torch.Tensor:
+    """Which points one BCAS layer keeps at pruning threshold ``prune`` (bool, one per point):
+    gamma >= prune, or among the top k by gamma (descending, ties to the lower index)."""
+    order = torch.sort(-gamma.detach().to(torch.float64), stable=True).indices
+    top = torch.zeros(gamma.shape[0], dtype=torch.bool)
+    top[order[:k]] = True
+    return (gamma >= prune) | top
 
 
 def optimal_matching(md0: torch.Tensor, md1: torch.Tensor, bin_score: torch.Tensor,

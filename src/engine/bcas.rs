@@ -346,9 +346,48 @@ pub fn sample(
     }
 }
 
+/// Pruning after one BCAS layer: clear `alive[i]` for every point with `gamma[i] < threshold`
+/// that is not among the top `k` by gamma (descending, ties to the lower index); a pruned point
+/// stays pruned. `order` is scratch.
+pub fn prune(gamma: &[f32], threshold: f32, k: usize, alive: &mut [bool], order: &mut Vec<u32>) {
+    if !gamma.iter().any(|&g| g < threshold) {
+        return;
+    }
+    order.clear();
+    order.extend(0..gamma.len() as u32);
+    order.sort_unstable_by(|&a, &b| {
+        gamma[b as usize]
+            .total_cmp(&gamma[a as usize])
+            .then(a.cmp(&b))
+    });
+    for &i in order.iter().skip(k) {
+        if gamma[i as usize] < threshold {
+            alive[i as usize] = false;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn prune_keeps_the_top_k_and_never_revives() {
+        let g = [0.1f32, 0.9, 0.05, 0.3, 0.05];
+        let mut alive = vec![true; 5];
+        let mut order = Vec::new();
+        prune(&g, 0.2, 2, &mut alive, &mut order);
+        // top 2: points 1 and 3; below 0.2 outside them: 0, 2, 4.
+        assert_eq!(alive, vec![false, true, false, true, false]);
+        let g = [0.9f32, 0.1, 0.9, 0.9, 0.9];
+        prune(&g, 0.2, 2, &mut alive, &mut order);
+        assert_eq!(alive, vec![false, false, false, true, false]);
+        // Ties at the k-th place go to the lower index.
+        let g = [0.1f32, 0.1, 0.1];
+        let mut alive = vec![true; 3];
+        prune(&g, 0.5, 1, &mut alive, &mut order);
+        assert_eq!(alive, vec![true, false, false]);
+    }
 
     #[test]
     fn radius_of_two_points() {

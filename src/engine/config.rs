@@ -126,6 +126,10 @@ pub struct MatchOptions {
     pub return_indices: bool,
     /// Keep intermediate features (for parity tests and debugging; allocates).
     pub keep_intermediates: bool,
+    /// Pruning threshold on the matchability gamma, in [0, 1); 0 (the default, or the weights
+    /// file's `prune_threshold`) runs every point through every layer. See docs/model.md
+    /// "Pruning".
+    pub prune_threshold: f32,
 }
 
 impl Default for MatchOptions {
@@ -138,6 +142,7 @@ impl Default for MatchOptions {
             k: None,
             return_indices: false,
             keep_intermediates: false,
+            prune_threshold: 0.0,
         }
     }
 }
@@ -148,8 +153,14 @@ impl MatchOptions {
         t.is_finite() && (0.0..=1.0).contains(&t)
     }
 
+    /// A pruning threshold is a matchability in [0, 1).
+    pub(crate) fn valid_prune(t: f32) -> bool {
+        t.is_finite() && (0.0..1.0).contains(&t)
+    }
+
     /// The defaults of a weights file: `MatchOptions::default()` with the file's calibrated
-    /// `match_threshold` where its metadata carries one (docs/weights.md).
+    /// `match_threshold` and its `prune_threshold` where its metadata carries them
+    /// (docs/weights.md).
     pub(crate) fn from_metadata(
         meta: &std::collections::BTreeMap<String, String>,
     ) -> Result<Self, WeightsError> {
@@ -162,6 +173,17 @@ impl MatchOptions {
                 .filter(|&t| Self::valid_threshold(t))
                 .ok_or_else(|| WeightsError::BadMetadata {
                     key: "match_threshold",
+                    value: v.clone(),
+                })?;
+        }
+        if let Some(v) = meta.get("prune_threshold") {
+            opts.prune_threshold = v
+                .trim()
+                .parse()
+                .ok()
+                .filter(|&t| Self::valid_prune(t))
+                .ok_or_else(|| WeightsError::BadMetadata {
+                    key: "prune_threshold",
                     value: v.clone(),
                 })?;
         }

@@ -215,6 +215,41 @@ impl Matcher {
     }
 }
 
+/// An assignment over the active points of a pruned pair (`active[s]`: their indices in image s,
+/// ascending) as one over all `n[s]` points: pruned points unmatched, with score and assigned
+/// mass 0.
+pub fn scatter(local: Assignment, active: [&[u32]; 2], n: [usize; 2]) -> Assignment {
+    let mut out = Assignment {
+        matches0: vec![-1; n[0]],
+        matches1: vec![-1; n[1]],
+        scores0: vec![0.0; n[0]],
+        scores1: vec![0.0; n[1]],
+        assigned0: vec![0.0; n[0]],
+        assigned1: vec![0.0; n[1]],
+        iterations: local.iterations,
+        log_domain: local.log_domain,
+    };
+    let sides = [
+        (&local.matches0, &local.scores0, &local.assigned0),
+        (&local.matches1, &local.scores1, &local.assigned1),
+    ];
+    for (s, (lm, ls, la)) in sides.into_iter().enumerate() {
+        let (own, other) = (active[s], active[1 - s]);
+        let (mt, sc, asg) = if s == 0 {
+            (&mut out.matches0, &mut out.scores0, &mut out.assigned0)
+        } else {
+            (&mut out.matches1, &mut out.scores1, &mut out.assigned1)
+        };
+        for (r, &i) in own.iter().enumerate() {
+            let i = i as usize;
+            mt[i] = usize::try_from(lm[r]).map_or(-1, |j| other[j] as i32);
+            sc[i] = ls[r];
+            asg[i] = la[r];
+        }
+    }
+    out
+}
+
 /// The stopping rule of both Sinkhorn forms: every chunk's worst relative row-marginal error
 /// (before this iteration's row update) is below `tol` (0: never stop early).
 fn converged(err: &[f32], tol: f32) -> bool {

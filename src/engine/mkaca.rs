@@ -21,6 +21,9 @@ pub struct MkacaBufs {
     tmp: Vec<f32>,
     gm: [Vec<f32>; 2],
     h: [Vec<f32>; 2],
+    /// The active points' rows (pruning), before and after the layer.
+    active_in: Vec<f32>,
+    active_out: Vec<f32>,
 }
 
 /// Gather the rows `idx` of `f` (row width `dim`) into `out`.
@@ -45,6 +48,8 @@ impl MkacaLayer {
     }
 
     /// One MKACA layer; `f` are updated in place. `g` matchability, `m` sampled indices.
+    /// `active[s]`: with pruning, the points of image s the intra/inter update runs on (in
+    /// ascending order; the other rows keep their features); `None`: every point.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -52,6 +57,7 @@ impl MkacaLayer {
         n: [usize; 2],
         g: [&[f32]; 2],
         m: [&[u32]; 2],
+        active: [Option<&[u32]>; 2],
         dim: usize,
         bufs: &mut MkacaBufs,
         attn: &mut AttnBufs,
@@ -79,41 +85,33 @@ impl MkacaLayer {
                 *o = gi[i as usize];
             }
         }
-        let (k0, k1) = (m[0].len(), m[1].len());
-        let h0 = grow(&mut bufs.h[0], n[0] * dim);
-        self.intra.forward(
-            f0,
-            n[0],
-            Some((&bufs.fm[0][..k0 * dim], k0, Some(&bufs.gm[0][..k0]))),
-            h0,
-            attn,
-            stop,
-        );
-        let h1 = grow(&mut bufs.h[1], n[1] * dim);
-        self.intra.forward(
-            f1,
-            n[1],
-            Some((&bufs.fm[1][..k1 * dim], k1, Some(&bufs.gm[1][..k1]))),
-            h1,
-            attn,
-            stop,
-        );
-        self.inter.forward(
-            &bufs.h[0][..n[0] * dim],
-            n[0],
-            Some((&bufs.fm[1][..k1 * dim], k1, Some(&bufs.gm[1][..k1]))),
-            f0,
-            attn,
-            stop,
-        );
-        self.inter.forward(
-            &bufs.h[1][..n[1] * dim],
-            n[1],
-            Some((&bufs.fm[0][..k0 * dim], k0, Some(&bufs.gm[0][..k0]))),
-            f1,
-            attn,
-            stop,
-        );
+        // Back-broadcast: F <- G(G(F, FM_own, gm_own), FM_other, gm_other), per image.
+        for (side, fi) in [f0, f1].into_iter().enumerate() {
+            let other = 1 - side;
+            let (ko, kt) = (m[side].len(), m[other].len());
+            let own = (&bufs.fm[side][..ko * dim], ko, Some(&bufs.gm[side][..ko]));
+            let theirs = (&bufs.fm[other][..kt * dim], kt, Some(&bufs.gm[other][..kt]));
+            match active[side] {
+                None => {
+                    let h = grow(&mut bufs.h[side], n[side] * dim);
+                    self.intra.forward(fi, n[side], Some(own), h, attn, stop);
+                    self.inter.forward(h, n[side], Some(theirs), fi, attn, stop);
+                }
+                Some(rows) => {
+                    let na = rows.len();
+                    let x = grow(&mut bufs.active_in, na * dim);
+                    gather_rows(fi, dim, rows, x);
+                    let h = grow(&mut bufs.h[side], na * dim);
+                    self.intra.forward(x, na, Some(own), h, attn, stop);
+                    let y = grow(&mut bufs.active_out, na * dim);
+                    self.inter.forward(h, na, Some(theirs), y, attn, stop);
+                    for (src, &i) in y.chunks_exact(dim).zip(rows) {
+                        let i = i as usize;
+                        fi[i * dim..(i + 1) * dim].copy_from_slice(src);
+                    }
+                }
+            }
+        }
     }
 
     pub fn flops(&self, n0: usize, n1: usize, k0: usize, k1: usize) -> f64 {

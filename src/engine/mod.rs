@@ -83,6 +83,8 @@ pub struct Intermediates {
     pub layers: Vec<[Vec<f32>; 2]>,
     /// gamma of every BCAS layer.
     pub gammas: Vec<[Vec<f32>; 2]>,
+    /// With pruning: which points are still active after every BCAS layer.
+    pub active: Vec<[Vec<bool>; 2]>,
 }
 
 /// What one forward returns.
@@ -123,6 +125,12 @@ pub struct Workspace {
     pooled: [Vec<f32>; 2],
     /// Indices sampled as matchable by the latest BCAS layer.
     sampled: [Vec<u32>; 2],
+    /// Pruning: which points are still active, their indices, and the active rows of the
+    /// final features.
+    alive: [Vec<bool>; 2],
+    active: [Vec<u32>; 2],
+    active_features: [Vec<f32>; 2],
+    prune_order: Vec<u32>,
     attn: AttnBufs,
     pred: PredBufs,
     mk: MkacaBufs,
@@ -298,6 +306,12 @@ impl Model {
         if o.k == Some(0) {
             return Err(EngineError::invalid("options.k", "must be at least 1"));
         }
+        if !MatchOptions::valid_prune(o.prune_threshold) {
+            return Err(EngineError::invalid(
+                "options.prune_threshold",
+                "must lie in [0, 1)",
+            ));
+        }
         Ok(())
     }
 
@@ -431,6 +445,11 @@ impl Model {
             ];
             let [g0, g1] = &mut ws.gamma;
             let (g0, g1) = (grow(g0, m), grow(g1, n));
+            for s in 0..2 {
+                ws.alive[s].clear();
+                ws.alive[s].resize(ns[s], true);
+            }
+            let mut pruned = false;
             for (l, (pred, mk)) in self.bcas.iter().zip(&self.mkaca).enumerate() {
                 check()?;
                 let bcas_start = Instant::now();
@@ -440,6 +459,17 @@ impl Model {
                 bcas::weighted_pool(f1, n, dim, (l > 0).then_some(&*g1), pooled1);
                 pred.forward(f0, m, pooled0, pooled1, g0, &mut ws.pred);
                 pred.forward(f1, n, pooled1, pooled0, g1, &mut ws.pred);
+                if opts.prune_threshold > 0.0 {
+                    for (s, g) in [&*g0, &*g1].into_iter().enumerate() {
+                        let t = opts.prune_threshold;
+                        bcas::prune(g, t, ks[s], &mut ws.alive[s], &mut ws.prune_order);
+                        let alive = &ws.alive[s];
+                        let active = &mut ws.active[s];
+                        active.clear();
+                        active.extend((0..ns[s] as u32).filter(|&i| alive[i as usize]));
+                        pruned |= active.len() < ns[s];
+                    }
+                }
                 bcas::sample(
                     &ws.positions[0],
                     g0,
@@ -462,14 +492,23 @@ impl Model {
                 }
                 if let Some(it) = inter.as_mut() {
                     it.gammas.push([g0.to_vec(), g1.to_vec()]);
+                    if opts.prune_threshold > 0.0 {
+                        it.active.push([ws.alive[0].clone(), ws.alive[1].clone()]);
+                    }
                 }
                 out.times.bcas += bcas_start.elapsed();
                 let mkaca_start = Instant::now();
+                let active = |s: usize| (ws.active[s].len() < ns[s]).then_some(&ws.active[s][..]);
                 mk.forward(
                     [&mut *f0, &mut *f1],
                     [m, n],
                     [g0, g1],
                     [&ws.sampled[0], &ws.sampled[1]],
+                    if pruned {
+                        [active(0), active(1)]
+                    } else {
+                        [None, None]
+                    },
                     dim,
                     &mut ws.mk,
                     &mut ws.attn,
@@ -482,21 +521,45 @@ impl Model {
             }
         }
 
-        // Optimal matching.
+        // Optimal matching, over the points still active.
         check()?;
         let matching_start = Instant::now();
-        let asg = self.matcher.forward(
-            f0,
-            m,
-            f1,
-            n,
-            opts.sinkhorn_iters,
-            opts.sinkhorn_tol,
-            opts.threshold,
-            sinkhorn,
-            &mut ws.sink,
-            stop,
-        )?;
+        let pruned = !self.bcas.is_empty()
+            && opts.prune_threshold > 0.0
+            && (ws.active[0].len() < m || ws.active[1].len() < n);
+        let mut asg = if pruned {
+            let [a0, a1] = &ws.active;
+            let [c0, c1] = &mut ws.active_features;
+            let (c0, c1) = (grow(c0, a0.len() * dim), grow(c1, a1.len() * dim));
+            mkaca::gather_rows(f0, dim, a0, c0);
+            mkaca::gather_rows(f1, dim, a1, c1);
+            let local = self.matcher.forward(
+                c0,
+                a0.len(),
+                c1,
+                a1.len(),
+                opts.sinkhorn_iters,
+                opts.sinkhorn_tol,
+                opts.threshold,
+                sinkhorn,
+                &mut ws.sink,
+                stop,
+            )?;
+            matching::scatter(local, [a0, a1], [m, n])
+        } else {
+            self.matcher.forward(
+                f0,
+                m,
+                f1,
+                n,
+                opts.sinkhorn_iters,
+                opts.sinkhorn_tol,
+                opts.threshold,
+                sinkhorn,
+                &mut ws.sink,
+                stop,
+            )?
+        };
         out.times.matching = matching_start.elapsed();
         if self.bcas.is_empty() {
             out.matchability0 = asg.assigned0;
@@ -505,10 +568,10 @@ impl Model {
             out.matchability0 = ws.gamma[0][..m].to_vec();
             out.matchability1 = ws.gamma[1][..n].to_vec();
         }
-        out.matches0 = asg.matches0;
-        out.matches1 = asg.matches1;
-        out.scores0 = asg.scores0;
-        out.scores1 = asg.scores1;
+        out.matches0 = std::mem::take(&mut asg.matches0);
+        out.matches1 = std::mem::take(&mut asg.matches1);
+        out.scores0 = std::mem::take(&mut asg.scores0);
+        out.scores1 = std::mem::take(&mut asg.scores1);
         out.sinkhorn_iterations = asg.iterations;
         out.sinkhorn_log_domain = asg.log_domain;
         out.intermediates = inter;

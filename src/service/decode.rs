@@ -254,6 +254,9 @@ pub fn decode_options(
     if let Some(t) = o.sinkhorn_tolerance {
         opts.sinkhorn_tol = t;
     }
+    if let Some(t) = o.prune_threshold {
+        opts.prune_threshold = t;
+    }
     opts.return_indices = o.return_sampled_indices;
     Ok(opts)
 }

@@ -256,6 +256,7 @@ impl Shared {
             }),
             metadata: info.metadata.clone().into_iter().collect(),
             default_threshold: self.model.default_options().threshold,
+            default_prune_threshold: self.model.default_options().prune_threshold,
         }
     }
 }

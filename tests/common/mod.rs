@@ -113,8 +113,15 @@ impl Cases {
             } else {
                 Some(o[3] as usize)
             },
+            prune_threshold: self.prune(case).unwrap_or(0.0),
             ..MatchOptions::default()
         }
+    }
+
+    /// The pruning threshold of a pruning case.
+    pub fn prune(&self, case: &str) -> Option<f32> {
+        let key = format!("{case}.prune");
+        self.has(&key).then(|| self.f64s(&key)[0] as f32)
     }
 
     /// One image's inputs of a case.

@@ -184,6 +184,7 @@ pub fn case(model: &Model, cases: &Cases, name: &str, id: &str, f16: bool) -> Ca
             k: opts.k.map(|k| k as u32),
             return_sampled_indices: true,
             sinkhorn_tolerance: None,
+            prune_threshold: (opts.prune_threshold > 0.0).then_some(opts.prune_threshold),
         }),
     };
     Case {

@@ -113,6 +113,21 @@ def test_bad_input_is_invalid_argument(client, mutate, field):
 def test_bad_option_is_invalid_argument(client):
     with pytest.raises(InvalidArgumentError, match="options.threshold"):
         client.match(*synthetic_pair(n=8), threshold=2.0)
+    with pytest.raises(InvalidArgumentError, match="options.prune_threshold"):
+        client.match(*synthetic_pair(n=8), prune_threshold=1.0)
+
+
+def test_pruning_leaves_pruned_points_unmatched(client):
+    k0, d0, s0, k1, d1, s1 = synthetic_pair(n=64, extra=8, seed=3)
+    info = client.model_info()
+    assert info.default_prune_threshold == 0.0
+    full = client.match(k0, d0, s0, k1, d1, s1, threshold=0.0)
+    # At the median matchability about half the points leave: fewer matches.
+    mid = float(np.median(np.concatenate([full.matchability0, full.matchability1])))
+    pruned = client.match(k0, d0, s0, k1, d1, s1, threshold=0.0, prune_threshold=mid)
+    assert 0 < pruned.num_matches < full.num_matches
+    same = client.match(k0, d0, s0, k1, d1, s1, threshold=0.0, prune_threshold=1e-9)
+    assert np.array_equal(same.matches0, full.matches0) and np.array_equal(same.scores0, full.scores0)
 
 
 def test_local_shape_errors(client):

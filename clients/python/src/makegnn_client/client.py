@@ -47,6 +47,7 @@ OPTION_NAMES = (
     "k",
     "return_sampled_indices",
     "sinkhorn_tolerance",
+    "prune_threshold",
 )
 
 PathOrBytes = Union[str, os.PathLike, bytes, None]
@@ -451,7 +452,7 @@ class Client:
         kpts0 / kpts1: (N, 2) keypoints (x, y) in pixels; desc0 / desc1: (N, D) descriptors;
         size0 / size1: (width, height). keypoint_scores0/1: optional detection scores (N,).
         Options (unset: model defaults): threshold, sinkhorn_iterations, sampling_ratio, k,
-        return_sampled_indices, sinkhorn_tolerance.
+        return_sampled_indices, sinkhorn_tolerance, prune_threshold.
         timeout: deadline in seconds for the whole call including retries (default: the client's).
         Raises InvalidArgumentError, ResourceExhaustedError, UnavailableError,
         DeadlineExceededError or MatchError.

@@ -22,20 +22,22 @@ class Image(_message.Message):
     def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., height: _Optional[float] = ..., f32_le: _Optional[bytes] = ..., f16_le: _Optional[bytes] = ..., scores: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class MatchOptions(_message.Message):
-    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance")
+    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance", "prune_threshold")
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_RATIO_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     RETURN_SAMPLED_INDICES_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_TOLERANCE_FIELD_NUMBER: _ClassVar[int]
+    PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     threshold: float
     sinkhorn_iterations: int
     sampling_ratio: float
     k: int
     return_sampled_indices: bool
     sinkhorn_tolerance: float
-    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ...) -> None: ...
+    prune_threshold: float
+    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ..., prune_threshold: _Optional[float] = ...) -> None: ...
 
 class MatchRequest(_message.Message):
     __slots__ = ("id", "image0", "image1", "options")
@@ -162,7 +164,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ..., max_references: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold")
+    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold", "default_prune_threshold")
     class MetadataEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -182,6 +184,7 @@ class ModelInfo(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     content_sha256: str
@@ -194,4 +197,5 @@ class ModelInfo(_message.Message):
     limits: ServerLimits
     metadata: _containers.ScalarMap[str, str]
     default_threshold: float
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ...) -> None: ...
+    default_prune_threshold: float
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ..., default_prune_threshold: _Optional[float] = ...) -> None: ...
