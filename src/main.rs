@@ -195,6 +195,10 @@ fn info(weights: &PathBuf) -> ExitCode {
         "prune_threshold:  {} (default of requests that set none; 0: no pruning)",
         model.default_options().prune_threshold
     );
+    println!(
+        "exit_confidence:  {} (default of requests that set none; 0: no early exit)",
+        model.default_options().exit_confidence
+    );
     println!("metadata:");
     for (k, v) in &i.metadata {
         println!("  {k} = {v}");

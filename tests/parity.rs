@@ -174,6 +174,17 @@ fn check_model(name: &str, min_cases: usize, score_tol: f64, tie_eps: f32) -> us
                     assert_eq!(act[s], want, "{tag}: {key}");
                 }
             }
+            let key = format!("{case}.layers_run");
+            if cases.has(&key) {
+                let want = cases.i64s(&key)[0] as usize;
+                assert_eq!(out.layers_run, want, "{tag}: layers run");
+            } else {
+                assert_eq!(
+                    out.layers_run,
+                    model.config().bcas_layers,
+                    "{tag}: layers run"
+                );
+            }
             if cases.prune(case).is_some() {
                 assert!(
                     !inter.active.is_empty(),

@@ -20,6 +20,7 @@ interval over pairs (``paired_deltas``).
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import os
 import sys
 import time
@@ -67,7 +68,8 @@ class Matcher:
         return self.fn(f0, f1)
 
 
-def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float = 0.0) -> Matcher:
+def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float = 0.0,
+                  exit_confidence: float = 0.0) -> Matcher:
     def match(f0, f1):
         if len(f0["kpts"]) == 0 or len(f1["kpts"]) == 0:
             return np.full(len(f0["kpts"]), -1), np.zeros(len(f0["kpts"]), np.float32)
@@ -78,9 +80,14 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float =
              "size0": torch.tensor([f0["size"]], dtype=torch.float32),
              "size1": torch.tensor([f1["size"]], dtype=torch.float32)}
         with torch.no_grad():
-            out = model(d, ratio=ratio, threshold=threshold, prune=prune)
+            out = model(d, ratio=ratio, threshold=threshold, prune=prune,
+                        exit_confidence=exit_confidence)
+            layers_run.append(out.get("layers_run", len(model.bcas)))
         return out["matches0"][0].numpy(), out["mscores0"][0].numpy()
-    return Matcher(match, scored=True)
+    layers_run: list[int] = []
+    m = Matcher(match, scored=True)
+    m.layers_run = layers_run
+    return m
 
 
 def nn_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None,
@@ -446,6 +453,9 @@ def main() -> None:
     ap.add_argument("--prune", default="",
                     help="pruning thresholds (docs/model.md \"Pruning\"), e.g. 0.05,0.1: each "
                     "weights file also runs pruned at each, compared with itself unpruned")
+    ap.add_argument("--exit", default="",
+                    help="early-exit shares (docs/model.md \"Early exit\"), e.g. 0.8,0.9: each "
+                    "weights file also runs with each, compared with itself without")
     args = ap.parse_args()
     sweep = [float(x) for x in args.sweep.split(",") if x]
     t = time.time()
@@ -475,8 +485,17 @@ def main() -> None:
             pruned[f"{label} prune {tp:g}"] = label
             methods[f"{label} prune {tp:g}"] = model_matcher(
                 model, args.ratio, min([args.threshold, *sweep]), prune=tp)
+        for te in [float(x) for x in args.exit.split(",") if x]:
+            pruned[f"{label} exit {te:g}"] = label
+            methods[f"{label} exit {te:g}"] = model_matcher(
+                model, args.ratio, min([args.threshold, *sweep]), exit_confidence=te)
     res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)
+    runs = {name: fn.layers_run for name, fn in methods.items() if getattr(fn, "layers_run", None)}
+    if any(name in pruned for name in runs):
+        table += ("\n\nBCAS + MKACA layers run per pair (all sets), mean and distribution: "
+                  + "; ".join(f"{name}: {np.mean(v):.2f} ({dict(sorted(Counter(v).items()))})"
+                              for name, v in runs.items()))
     if swept:
         table += ("\n\nThe models at other match thresholds (same forward pass; the table above "
                   f"is at {args.threshold:g}):\n\n" + summarise(swept))

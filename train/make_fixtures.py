@@ -24,6 +24,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from export import save_model
+import model as M
 from model import Config, MaKeGNN
 
 torch.use_deterministic_algorithms(True)
@@ -96,8 +97,14 @@ CASES = [
     # in every layer; no gamma lies within PRUNE_MARGIN of them.
     ("prune", 200, 150, {"prune": 0.47}, {}),
     ("prune_k", 120, 90, {"prune": 0.5, "k": 20, "threshold": 0.05}, {}),
+    # Early exit (docs/model.md "Early exit"): the tiny models check after their first layer,
+    # where the sharp one has about a third of its points confident: it exits at 0.3 and runs on
+    # at 0.95 (the plain tiny model runs on in all three).
+    ("exit", 150, 120, {"exit_confidence": 0.3}, {}),
+    ("exit_not", 150, 120, {"exit_confidence": 0.95}, {}),
+    ("exit_prune", 150, 120, {"exit_confidence": 0.3, "prune": 0.4}, {}),
 ]
-PRUNE_CASES = {"prune", "prune_k"}
+PRUNE_CASES = {"prune", "prune_k", "exit", "exit_not", "exit_prune"}  # BCAS layers needed
 PRUNE_MARGIN = 2e-5
 LARGE = {"large"}
 
@@ -106,13 +113,20 @@ def run_case(model: MaKeGNN, pair: dict, opts: dict) -> dict:
     data = {k: v[None] for k, v in pair.items()}
     kw = dict(ratio=opts.get("ratio", 128.0 / 2000.0), k=opts.get("k"),
               sinkhorn_iters=opts.get("sinkhorn_iters", 100), threshold=opts.get("threshold", 0.2),
-              prune=opts.get("prune", 0.0))
+              prune=opts.get("prune", 0.0), exit_confidence=opts.get("exit_confidence", 0.0))
     with torch.no_grad():
         out = model(data, keep=True, **kw)
     if kw["prune"] > 0:
         for g0, g1 in out["gammas"]:
             near = float(torch.cat([g0, g1], 1).sub(kw["prune"]).abs().min())
             assert near > PRUNE_MARGIN, f"a gamma lies {near} from the pruning threshold"
+    for _, share, lp in out.get("exit_checks", []):
+        # Neither the share nor any row's or column's best entry is at its decision boundary.
+        p = lp[0].exp()
+        best = torch.cat([p[:-1].max(1).values, p[:, :-1].max(0).values])
+        near = float((best - M.EXIT_POINT_CONFIDENCE).abs().min())
+        assert near > PRUNE_MARGIN, f"a plan entry lies {near} from EXIT_POINT_CONFIDENCE"
+        assert abs(share - kw["exit_confidence"]) > 0.02, f"exit share {share} at the option"
     return out
 
 
@@ -126,6 +140,9 @@ def case_tensors(name: str, pair: dict, opts: dict, out: dict, large: bool) -> d
     }
     t[f"{name}.opt"] = torch.tensor([o["threshold"], o["sinkhorn_iters"], o["ratio"], o["k"]],
                                     dtype=torch.float64)
+    if "exit_confidence" in opts:
+        t[f"{name}.exit_confidence"] = torch.tensor([opts["exit_confidence"]], dtype=torch.float64)
+        t[f"{name}.layers_run"] = torch.tensor([out["layers_run"]], dtype=torch.int64)
     if "prune" in opts:
         t[f"{name}.prune"] = torch.tensor([opts["prune"]], dtype=torch.float64)
         # The points each image has active after every BCAS layer (0/1).
@@ -164,7 +181,7 @@ MODELS = {
                               encoder_channels=[16, 32], encoder_scores=True), 6.0,
                        {c[0] for c in CASES} - PRUNE_CASES),
     "tiny_makegnn_sharp": (TINY, 45.0, {"basic", "unequal", "explicit_k", "duplicates",
-                                        "one_point", "ratio"}),
+                                        "one_point", "ratio", "exit", "exit_not", "exit_prune"}),
 }
 
 
@@ -191,9 +208,9 @@ def generate(outdir: str, with_large: bool = True) -> None:
             tensors.update(case_tensors(cname, pair, opts, out, large))
             names.append(cname)
             nm = int((out["matches0"] >= 0).sum())
-            act = ""
+            act = f" layers run {out['layers_run']}" if "exit_checks" in out else ""
             if "active" in out:
-                act = " active after each layer " + ", ".join(
+                act += " active after each layer " + ", ".join(
                     f"{int(a0.sum())}/{int(a1.sum())}" for a0, a1 in out["active"])
             print(f"{mname}/{cname}: M={m} N={n} matches={nm}{act}", file=sys.stderr)
         save_file(tensors, os.path.join(outdir, f"{mname}_cases.safetensors"),

@@ -397,7 +397,7 @@ class MaKeGNN(nn.Module):
 
     def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
                 sinkhorn_iters: int = 100, threshold: float = DEFAULT_THRESHOLD,
-                keep: bool = False, prune: float = 0.0) -> dict:
+                keep: bool = False, prune: float = 0.0, exit_confidence: float = 0.0) -> dict:
         """data: kpts0/1 (B, n, 2) pixels, size0/1 (B, 2) = (W, H), desc0/1 (B, n, D),
         optional scores0/1 (B, n). Returns log_P, matches, scores, gammas (per BCAS layer),
         sampled indices; with keep=True also the intermediate features.
@@ -407,9 +407,17 @@ class MaKeGNN(nn.Module):
         later MKACA layers leave its feature as it is (it still counts in the BCAS statistics
         and as a key), and it stays out of the optimal matching, unmatched. ``active`` holds
         each layer's masks of the points still active after it; log_P is over the points active
-        at the end. Everything else has the unpruned shapes."""
-        if prune > 0:
-            return self._forward_pruned(data, ratio, k, sinkhorn_iters, threshold, keep, prune)
+        at the end. Everything else has the unpruned shapes.
+
+        ``exit_confidence`` = a > 0 (inference, B = 1; docs/model.md "Early exit"): after each
+        MKACA layer of ``exit_layers``, the optimal matching of that layer's features; when a
+        share >= a of the (active) points of both images is confident (one column or row of the
+        plan, a match or the dustbin, holds >= EXIT_POINT_CONFIDENCE of its mass), that plan is
+        the answer and the later layers do not run. ``layers_run`` counts the BCAS+MKACA layers
+        run."""
+        if prune > 0 or exit_confidence > 0:
+            return self._forward_adaptive(data, ratio, k, sinkhorn_iters, threshold, keep, prune,
+                                          exit_confidence)
         kp0, kp1 = data["kpts0"], data["kpts1"]
         b, m, n = kp0.shape[0], kp0.shape[1], kp1.shape[1]
         out: dict = {"feats": [], "gammas": [], "indices": []}
@@ -474,11 +482,14 @@ class MaKeGNN(nn.Module):
         return out
 
 
-    def _forward_pruned(self, data, ratio, k, sinkhorn_iters, threshold, keep, prune) -> dict:
+    def _forward_adaptive(self, data, ratio, k, sinkhorn_iters, threshold, keep, prune,
+                          exit_confidence) -> dict:
         kp0, kp1 = data["kpts0"], data["kpts1"]
         assert kp0.shape[0] == 1, "pruning runs one pair at a time"
         if len(self.bcas) == 0 or kp0.shape[1] == 0 or kp1.shape[1] == 0:
-            return self.forward(data, ratio, k, sinkhorn_iters, threshold, keep)
+            out = self.forward(data, ratio, k, sinkhorn_iters, threshold, keep)
+            out["layers_run"] = len(self.bcas)
+            return out
         ns = [kp0.shape[1], kp1.shape[1]]
         p = [normalize_keypoints(kp0, data["size0"]), normalize_keypoints(kp1, data["size1"])]
         s = [data.get("scores0"), data.get("scores1")]
@@ -495,7 +506,11 @@ class MaKeGNN(nn.Module):
         ks = [num_samples(ns[i], ratio, k) for i in range(2)]
         alive = [torch.ones(c, dtype=torch.bool) for c in ns]
         g = [f[0].new_ones((1, ns[0])), f[1].new_ones((1, ns[1]))]
-        for bcas, mkaca in zip(self.bcas, self.mkaca):
+        checks = exit_layers(len(self.bcas)) if exit_confidence > 0 else []
+        log_p = None
+        out["layers_run"] = 0
+        for l, (bcas, mkaca) in enumerate(zip(self.bcas, self.mkaca)):
+            out["layers_run"] = l + 1
             g = list(bcas(f[0], f[1], g[0], g[1]))
             out["gammas"].append(tuple(g))
             for i in range(2):
@@ -510,9 +525,21 @@ class MaKeGNN(nn.Module):
             f = [torch.where(alive[i][None, :, None], new[i], f[i]) for i in range(2)]
             if keep:
                 out["feats"].append(tuple(f))
+            if l in checks:
+                act = [torch.nonzero(a).squeeze(1) for a in alive]
+                lp = optimal_matching(self.final_proj(f[0][:, act[0]]),
+                                      self.final_proj(f[1][:, act[1]]), self.bin_score,
+                                      sinkhorn_iters)
+                share = confident_share(lp)
+                out.setdefault("exit_checks", []).append((l, share, lp))
+                if share >= exit_confidence:
+                    log_p = lp
+                    break
         act = [torch.nonzero(a).squeeze(1) for a in alive]
-        log_p = optimal_matching(self.final_proj(f[0][:, act[0]]), self.final_proj(f[1][:, act[1]]),
-                                 self.bin_score, sinkhorn_iters)
+        if log_p is None:
+            log_p = optimal_matching(self.final_proj(f[0][:, act[0]]),
+                                     self.final_proj(f[1][:, act[1]]), self.bin_score,
+                                     sinkhorn_iters)
         out["log_p"] = log_p
         local = extract_matches(log_p, threshold)
         for i, (a, o) in enumerate([(act[0], act[1]), (act[1], act[0])]):
@@ -524,6 +551,27 @@ class MaKeGNN(nn.Module):
             out[f"matches{i}"], out[f"mscores{i}"] = mt, ms
         out["gamma0"], out["gamma1"] = g
         return out
+
+
+# Early exit: a point is confident when one entry of its row (image A) or column (image B) of
+# the plan, a real match or the dustbin, holds at least this much of its mass (which is 1).
+EXIT_POINT_CONFIDENCE = 0.9
+
+
+def exit_layers(layers: int) -> list[int]:
+    """The MKACA layers (0-based) after which early exit is checked: from the middle one up to
+    the last but one (2, 3, 4 of 6; 0 of 2)."""
+    return list(range((layers + 1) // 2 - 1, layers - 1))
+
+
+def confident_share(log_p: torch.Tensor) -> float:
+    """The share of real rows and columns of a plan (1, M+1, N+1) with an entry >=
+    EXIT_POINT_CONFIDENCE (a match above 0.5 is mutual, so this counts mutual matches with a
+    score >= 0.9 and points whose dustbin entry is >= 0.9)."""
+    p = log_p[0].exp()
+    rows = (p[:-1, :] >= EXIT_POINT_CONFIDENCE).any(1)
+    cols = (p[:, :-1] >= EXIT_POINT_CONFIDENCE).any(0)
+    return float(rows.sum() + cols.sum()) / max(1, rows.numel() + cols.numel())
 
 
 def prune_keep(gamma: torch.Tensor, prune: float, k: int) -> torch.Tensor:

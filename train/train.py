@@ -431,7 +431,8 @@ def save_checkpoint(path, model, opt, step, cfg, rng, log, args, ema=None, init_
 def build_optimizer(model: torch.nn.Module, args) -> torch.optim.Optimizer:
     """Adam with per-group learning rates: base --lr, attention q/k x --lr-qk-mult, the dustbin
     score at --lr-bin, the projection's log scale at --lr-scale. Each group's ``lr_mult`` is
-    applied to the schedule's value every step."""
+    applied to the schedule's value every step; a resumed run takes them from its command line,
+    so a resume may change them."""
     groups: dict[str, list] = {}
     for name, p in model.named_parameters():
         g = param_name_group(name)
@@ -576,7 +577,10 @@ def main() -> None:
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         assert Config(**ck["config"]) == cfg, "checkpoint config differs from --config"
         model.load_state_dict(ck["model"])
+        mults = {g["name"]: g["lr_mult"] for g in opt.param_groups}
         opt.load_state_dict(ck["optimizer"])
+        for g in opt.param_groups:  # this command's per-group rates, not the checkpoint's
+            g["lr_mult"] = mults[g["name"]]
         step, log = ck["step"], ck["log"]
         init_state = ck.get("init_state", init_state)
         rng.bit_generator.state = ck["rng_numpy"]

@@ -130,6 +130,20 @@ pub struct MatchOptions {
     /// file's `prune_threshold`) runs every point through every layer. See docs/model.md
     /// "Pruning".
     pub prune_threshold: f32,
+    /// Early exit, in [0, 1]: after each MKACA layer of [`exit_layers`], stop when at least this
+    /// share of the (active) points is confidently assigned (docs/model.md "Early exit"); 0 (the
+    /// default, or the weights file's `exit_confidence`) runs every layer.
+    pub exit_confidence: f32,
+}
+
+/// Early exit: a point is confident when one entry of its row (image A) or column (image B) of
+/// the plan, a real match or the dustbin, holds at least this share of its mass.
+pub const EXIT_POINT_CONFIDENCE: f32 = 0.9;
+
+/// The BCAS + MKACA layers (0-based) after which early exit is checked: from the middle one to
+/// the last but one (2, 3 and 4 of 6).
+pub fn exit_layers(layers: usize) -> std::ops::Range<usize> {
+    (layers.div_ceil(2)).saturating_sub(1)..layers.saturating_sub(1)
 }
 
 impl Default for MatchOptions {
@@ -143,6 +157,7 @@ impl Default for MatchOptions {
             return_indices: false,
             keep_intermediates: false,
             prune_threshold: 0.0,
+            exit_confidence: 0.0,
         }
     }
 }
@@ -173,6 +188,17 @@ impl MatchOptions {
                 .filter(|&t| Self::valid_threshold(t))
                 .ok_or_else(|| WeightsError::BadMetadata {
                     key: "match_threshold",
+                    value: v.clone(),
+                })?;
+        }
+        if let Some(v) = meta.get("exit_confidence") {
+            opts.exit_confidence = v
+                .trim()
+                .parse()
+                .ok()
+                .filter(|t: &f32| t.is_finite() && (0.0..=1.0).contains(t))
+                .ok_or_else(|| WeightsError::BadMetadata {
+                    key: "exit_confidence",
                     value: v.clone(),
                 })?;
         }

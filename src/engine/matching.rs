@@ -12,6 +12,7 @@
 //! within `sinkhorn_tol`, and both poll the caller's [`Interrupt`] once per iteration.
 
 use super::attention::grow;
+use super::config::EXIT_POINT_CONFIDENCE;
 use super::error::{EngineError, WeightsError};
 use super::interrupt::Interrupt;
 use super::linalg::{gemm_nt, Linear};
@@ -59,6 +60,8 @@ pub struct Assignment {
     pub iterations: usize,
     /// Whether the log-domain fallback ran.
     pub log_domain: bool,
+    /// Rows and columns with an entry (a match or the dustbin) >= EXIT_POINT_CONFIDENCE.
+    pub confident: usize,
 }
 
 /// Which Sinkhorn implementation to use (the log-domain one is the reference and the fallback).
@@ -228,6 +231,7 @@ pub fn scatter(local: Assignment, active: [&[u32]; 2], n: [usize; 2]) -> Assignm
         assigned1: vec![0.0; n[1]],
         iterations: local.iterations,
         log_domain: local.log_domain,
+        confident: local.confident,
     };
     let sides = [
         (&local.matches0, &local.scores0, &local.assigned0),
@@ -508,7 +512,21 @@ fn extract(
         assigned1: (0..n).map(|j| 1.0 - prob(m, j, x[m * w + j])).collect(),
         iterations: 0,
         log_domain: false,
+        confident: 0,
     };
+    let sure = |p: f32| p >= EXIT_POINT_CONFIDENCE;
+    out.confident = (0..m)
+        .filter(|&i| {
+            let j = idx0[i] as usize;
+            sure(prob(i, j, x[i * w + j])) || sure(prob(i, n, x[i * w + n]))
+        })
+        .count()
+        + (0..n)
+            .filter(|&j| {
+                let i = idx1[j] as usize;
+                sure(prob(i, j, x[i * w + j])) || sure(prob(m, j, x[m * w + j]))
+            })
+            .count();
     let mut valid0 = vec![false; m];
     for i in 0..m {
         let j = idx0[i] as usize;

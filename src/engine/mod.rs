@@ -26,7 +26,9 @@ pub(crate) mod rng;
 pub(crate) mod simd;
 pub(crate) mod weights;
 
-pub use config::{num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO};
+pub use config::{
+    exit_layers, num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO, EXIT_POINT_CONFIDENCE,
+};
 pub use error::{EngineError, WeightsError};
 pub use interrupt::{Interrupt, Never};
 pub use matching::SinkhornKind;
@@ -105,6 +107,8 @@ pub struct MatchOutput {
     pub times: StageTimes,
     pub sinkhorn_iterations: usize,
     pub sinkhorn_log_domain: bool,
+    /// BCAS + MKACA layers run: all of them, or fewer after an early exit.
+    pub layers_run: usize,
 }
 
 /// Reusable memory for forwards. Buffers grow to the largest request seen and are then reused,
@@ -306,6 +310,12 @@ impl Model {
         if o.k == Some(0) {
             return Err(EngineError::invalid("options.k", "must be at least 1"));
         }
+        if !(o.exit_confidence.is_finite() && (0.0..=1.0).contains(&o.exit_confidence)) {
+            return Err(EngineError::invalid(
+                "options.exit_confidence",
+                "must lie in [0, 1]",
+            ));
+        }
         if !MatchOptions::valid_prune(o.prune_threshold) {
             return Err(EngineError::invalid(
                 "options.prune_threshold",
@@ -340,6 +350,46 @@ impl Model {
             self.bcas.len() as f64 * 2.0 * (m + n) as f64 * (3.0 * d * d + 3.0 * d * d + d * d + d);
         f += self.matcher.flops(m, n, iters_run);
         f
+    }
+
+    /// The optimal matching of the final features `f` (rows of D), over the `active` points of
+    /// each image when pruning left some out (their assignment scattered back to all points).
+    #[allow(clippy::too_many_arguments)]
+    fn match_points(
+        &self,
+        f: [&[f32]; 2],
+        n: [usize; 2],
+        active: Option<[&[u32]; 2]>,
+        compact: &mut [Vec<f32>; 2],
+        sink: &mut SinkBufs,
+        opts: &MatchOptions,
+        sinkhorn: SinkhornKind,
+        stop: &dyn Interrupt,
+    ) -> Result<matching::Assignment, EngineError> {
+        let dim = self.cfg.descriptor_dim;
+        let run = |f0: &[f32], m: usize, f1: &[f32], n: usize, sink: &mut SinkBufs| {
+            self.matcher.forward(
+                f0,
+                m,
+                f1,
+                n,
+                opts.sinkhorn_iters,
+                opts.sinkhorn_tol,
+                opts.threshold,
+                sinkhorn,
+                sink,
+                stop,
+            )
+        };
+        let Some([a0, a1]) = active else {
+            return run(f[0], n[0], f[1], n[1], sink);
+        };
+        let [c0, c1] = compact;
+        let (c0, c1) = (grow(c0, a0.len() * dim), grow(c1, a1.len() * dim));
+        mkaca::gather_rows(f[0], dim, a0, c0);
+        mkaca::gather_rows(f[1], dim, a1, c1);
+        let local = run(c0, a0.len(), c1, a1.len(), sink)?;
+        Ok(matching::scatter(local, [a0, a1], n))
     }
 
     /// Run the model on one pair. Validates inputs first; never panics on bad input.
@@ -434,6 +484,7 @@ impl Model {
         out.times.ica = ica_start.elapsed();
 
         // BCAS + MKACA layers.
+        let mut exited = None;
         if !self.bcas.is_empty() {
             let radius = [
                 bcas::nms_radius(&ws.positions[0], m),
@@ -518,49 +569,55 @@ impl Model {
                     it.layers.push([f0.to_vec(), f1.to_vec()]);
                 }
                 out.times.mkaca += mkaca_start.elapsed();
+                out.layers_run = l + 1;
+                if opts.exit_confidence > 0.0 && exit_layers(self.bcas.len()).contains(&l) {
+                    check()?;
+                    let start = Instant::now();
+                    let active = pruned.then_some([&ws.active[0][..], &ws.active[1][..]]);
+                    let asg = self.match_points(
+                        [&*f0, &*f1],
+                        [m, n],
+                        active,
+                        &mut ws.active_features,
+                        &mut ws.sink,
+                        opts,
+                        sinkhorn,
+                        stop,
+                    )?;
+                    out.times.matching += start.elapsed();
+                    let points = active.map_or(m + n, |[a0, a1]| a0.len() + a1.len());
+                    if asg.confident as f64 >= opts.exit_confidence as f64 * points as f64 {
+                        exited = Some(asg);
+                        break;
+                    }
+                }
             }
         }
 
-        // Optimal matching, over the points still active.
+        // Optimal matching, over the points still active (unless a layer exited early).
         check()?;
         let matching_start = Instant::now();
-        let pruned = !self.bcas.is_empty()
-            && opts.prune_threshold > 0.0
-            && (ws.active[0].len() < m || ws.active[1].len() < n);
-        let mut asg = if pruned {
-            let [a0, a1] = &ws.active;
-            let [c0, c1] = &mut ws.active_features;
-            let (c0, c1) = (grow(c0, a0.len() * dim), grow(c1, a1.len() * dim));
-            mkaca::gather_rows(f0, dim, a0, c0);
-            mkaca::gather_rows(f1, dim, a1, c1);
-            let local = self.matcher.forward(
-                c0,
-                a0.len(),
-                c1,
-                a1.len(),
-                opts.sinkhorn_iters,
-                opts.sinkhorn_tol,
-                opts.threshold,
-                sinkhorn,
-                &mut ws.sink,
-                stop,
-            )?;
-            matching::scatter(local, [a0, a1], [m, n])
-        } else {
-            self.matcher.forward(
-                f0,
-                m,
-                f1,
-                n,
-                opts.sinkhorn_iters,
-                opts.sinkhorn_tol,
-                opts.threshold,
-                sinkhorn,
-                &mut ws.sink,
-                stop,
-            )?
+        let mut asg = match exited {
+            Some(asg) => asg,
+            None => {
+                let pruned = !self.bcas.is_empty()
+                    && opts.prune_threshold > 0.0
+                    && (ws.active[0].len() < m || ws.active[1].len() < n);
+                let active = pruned.then_some([&ws.active[0][..], &ws.active[1][..]]);
+                let asg = self.match_points(
+                    [&*f0, &*f1],
+                    [m, n],
+                    active,
+                    &mut ws.active_features,
+                    &mut ws.sink,
+                    opts,
+                    sinkhorn,
+                    stop,
+                )?;
+                out.times.matching += matching_start.elapsed();
+                asg
+            }
         };
-        out.times.matching = matching_start.elapsed();
         if self.bcas.is_empty() {
             out.matchability0 = asg.assigned0;
             out.matchability1 = asg.assigned1;

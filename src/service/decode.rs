@@ -257,6 +257,9 @@ pub fn decode_options(
     if let Some(t) = o.prune_threshold {
         opts.prune_threshold = t;
     }
+    if let Some(t) = o.exit_confidence {
+        opts.exit_confidence = t;
+    }
     opts.return_indices = o.return_sampled_indices;
     Ok(opts)
 }

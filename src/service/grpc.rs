@@ -103,6 +103,7 @@ fn to_response(id: String, r: JobResult) -> proto::MatchResponse {
             batch_size: r.batch_size as u32,
         }),
         sinkhorn_iterations: o.sinkhorn_iterations as u32,
+        layers_run: o.layers_run as u32,
     }
 }
 
@@ -257,6 +258,7 @@ impl Shared {
             metadata: info.metadata.clone().into_iter().collect(),
             default_threshold: self.model.default_options().threshold,
             default_prune_threshold: self.model.default_options().prune_threshold,
+            default_exit_confidence: self.model.default_options().exit_confidence,
         }
     }
 }

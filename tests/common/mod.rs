@@ -114,6 +114,7 @@ impl Cases {
                 Some(o[3] as usize)
             },
             prune_threshold: self.prune(case).unwrap_or(0.0),
+            exit_confidence: self.exit_confidence(case).unwrap_or(0.0),
             ..MatchOptions::default()
         }
     }
@@ -121,6 +122,12 @@ impl Cases {
     /// The pruning threshold of a pruning case.
     pub fn prune(&self, case: &str) -> Option<f32> {
         let key = format!("{case}.prune");
+        self.has(&key).then(|| self.f64s(&key)[0] as f32)
+    }
+
+    /// The early-exit share of an early-exit case.
+    pub fn exit_confidence(&self, case: &str) -> Option<f32> {
+        let key = format!("{case}.exit_confidence");
         self.has(&key).then(|| self.f64s(&key)[0] as f32)
     }
 

@@ -185,6 +185,7 @@ pub fn case(model: &Model, cases: &Cases, name: &str, id: &str, f16: bool) -> Ca
             return_sampled_indices: true,
             sinkhorn_tolerance: None,
             prune_threshold: (opts.prune_threshold > 0.0).then_some(opts.prune_threshold),
+            exit_confidence: (opts.exit_confidence > 0.0).then_some(opts.exit_confidence),
         }),
     };
     Case {

@@ -48,6 +48,7 @@ OPTION_NAMES = (
     "return_sampled_indices",
     "sinkhorn_tolerance",
     "prune_threshold",
+    "exit_confidence",
 )
 
 PathOrBytes = Union[str, os.PathLike, bytes, None]
@@ -153,6 +154,8 @@ class MatchResult:
     batch_size: int = 0
     sinkhorn_iterations: int = 0
     attempts: int = 1
+    #: BCAS + MKACA layers run (fewer than the model's after an early exit).
+    layers_run: int = 0
 
     @property
     def num_matches(self) -> int:
@@ -182,6 +185,7 @@ class MatchResult:
             batch_size=t.batch_size,
             sinkhorn_iterations=r.sinkhorn_iterations,
             attempts=attempts,
+            layers_run=r.layers_run,
         )
 
 
@@ -452,7 +456,7 @@ class Client:
         kpts0 / kpts1: (N, 2) keypoints (x, y) in pixels; desc0 / desc1: (N, D) descriptors;
         size0 / size1: (width, height). keypoint_scores0/1: optional detection scores (N,).
         Options (unset: model defaults): threshold, sinkhorn_iterations, sampling_ratio, k,
-        return_sampled_indices, sinkhorn_tolerance, prune_threshold.
+        return_sampled_indices, sinkhorn_tolerance, prune_threshold, exit_confidence.
         timeout: deadline in seconds for the whole call including retries (default: the client's).
         Raises InvalidArgumentError, ResourceExhaustedError, UnavailableError,
         DeadlineExceededError or MatchError.

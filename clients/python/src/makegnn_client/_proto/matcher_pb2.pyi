@@ -22,7 +22,7 @@ class Image(_message.Message):
     def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., height: _Optional[float] = ..., f32_le: _Optional[bytes] = ..., f16_le: _Optional[bytes] = ..., scores: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class MatchOptions(_message.Message):
-    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance", "prune_threshold")
+    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance", "prune_threshold", "exit_confidence")
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_RATIO_FIELD_NUMBER: _ClassVar[int]
@@ -30,6 +30,7 @@ class MatchOptions(_message.Message):
     RETURN_SAMPLED_INDICES_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    EXIT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     threshold: float
     sinkhorn_iterations: int
     sampling_ratio: float
@@ -37,7 +38,8 @@ class MatchOptions(_message.Message):
     return_sampled_indices: bool
     sinkhorn_tolerance: float
     prune_threshold: float
-    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ..., prune_threshold: _Optional[float] = ...) -> None: ...
+    exit_confidence: float
+    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ..., prune_threshold: _Optional[float] = ..., exit_confidence: _Optional[float] = ...) -> None: ...
 
 class MatchRequest(_message.Message):
     __slots__ = ("id", "image0", "image1", "options")
@@ -70,7 +72,7 @@ class Timing(_message.Message):
     def __init__(self, queue_us: _Optional[int] = ..., compute_us: _Optional[int] = ..., batch_size: _Optional[int] = ...) -> None: ...
 
 class MatchResponse(_message.Message):
-    __slots__ = ("id", "matches0", "matches1", "scores0", "scores1", "matchability0", "matchability1", "sampled", "timing", "sinkhorn_iterations")
+    __slots__ = ("id", "matches0", "matches1", "scores0", "scores1", "matchability0", "matchability1", "sampled", "timing", "sinkhorn_iterations", "layers_run")
     ID_FIELD_NUMBER: _ClassVar[int]
     MATCHES0_FIELD_NUMBER: _ClassVar[int]
     MATCHES1_FIELD_NUMBER: _ClassVar[int]
@@ -81,6 +83,7 @@ class MatchResponse(_message.Message):
     SAMPLED_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    LAYERS_RUN_FIELD_NUMBER: _ClassVar[int]
     id: str
     matches0: _containers.RepeatedScalarFieldContainer[int]
     matches1: _containers.RepeatedScalarFieldContainer[int]
@@ -91,7 +94,8 @@ class MatchResponse(_message.Message):
     sampled: _containers.RepeatedCompositeFieldContainer[SampledIndices]
     timing: Timing
     sinkhorn_iterations: int
-    def __init__(self, id: _Optional[str] = ..., matches0: _Optional[_Iterable[int]] = ..., matches1: _Optional[_Iterable[int]] = ..., scores0: _Optional[_Iterable[float]] = ..., scores1: _Optional[_Iterable[float]] = ..., matchability0: _Optional[_Iterable[float]] = ..., matchability1: _Optional[_Iterable[float]] = ..., sampled: _Optional[_Iterable[_Union[SampledIndices, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., sinkhorn_iterations: _Optional[int] = ...) -> None: ...
+    layers_run: int
+    def __init__(self, id: _Optional[str] = ..., matches0: _Optional[_Iterable[int]] = ..., matches1: _Optional[_Iterable[int]] = ..., scores0: _Optional[_Iterable[float]] = ..., scores1: _Optional[_Iterable[float]] = ..., matchability0: _Optional[_Iterable[float]] = ..., matchability1: _Optional[_Iterable[float]] = ..., sampled: _Optional[_Iterable[_Union[SampledIndices, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., sinkhorn_iterations: _Optional[int] = ..., layers_run: _Optional[int] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "message")
@@ -164,7 +168,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ..., max_references: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold", "default_prune_threshold")
+    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold", "default_prune_threshold", "default_exit_confidence")
     class MetadataEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -185,6 +189,7 @@ class ModelInfo(_message.Message):
     METADATA_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_EXIT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     content_sha256: str
@@ -198,4 +203,5 @@ class ModelInfo(_message.Message):
     metadata: _containers.ScalarMap[str, str]
     default_threshold: float
     default_prune_threshold: float
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ..., default_prune_threshold: _Optional[float] = ...) -> None: ...
+    default_exit_confidence: float
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ..., default_prune_threshold: _Optional[float] = ..., default_exit_confidence: _Optional[float] = ...) -> None: ...
