@@ -43,6 +43,7 @@ BEGIN, END = "<!-- lightglue:begin -->", "<!-- lightglue:end -->"
 # ALIKED's detection threshold for the rows whose keypoint count is the budget (like RootSIFT's).
 FILL_THRESHOLD = 1e-3
 OURS = "RootSIFT + MaKeGNN (this service)"
+NOTE = ("Read the keypoint columns with the times: OpenCV SIFT finds fewer than 2048 keypoints on the 640x480 TUM frames (the 2048 rows' mean is what it found), ALIKED at its default threshold fewer than either budget. LightGlue is far more precise (97-98% against 81-82%). Pruning and early exit are untrained options (the model card has their accuracy cost on the held-out warps); early exit's checks cost more here than the layers they save, since few pairs are confident enough to stop.")
 
 
 def dev_pairs(tum_pairs: int):
@@ -104,6 +105,9 @@ def main() -> None:
                     "those rows out")
     ap.add_argument("--prune", type=float, nargs="*", default=[],
                     help="also run MaKeGNN with these pruning thresholds (options.prune_threshold)")
+    ap.add_argument("--exit", type=float, nargs="*", default=[],
+                    help="also run MaKeGNN with these early-exit shares (options.exit_confidence), "
+                    "each with the first --prune threshold too if there is one")
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "benchmarks.md"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -123,6 +127,10 @@ def main() -> None:
         detectors[", budget filled"] = args.fill_threshold
     ours = {OURS: {}, **{f"RootSIFT + MaKeGNN, pruning {t:g} (this service)": {"prune_threshold": t}
                          for t in args.prune}}
+    for a in args.exit:
+        both = {"exit_confidence": a, **({"prune_threshold": args.prune[0]} if args.prune else {})}
+        name = f"exit {a:g}" + (f" + pruning {args.prune[0]:g}" if args.prune else "")
+        ours[f"RootSIFT + MaKeGNN, {name} (this service)"] = both
     for n in args.sizes:
         aliked = {suffix: ALIKED(max_num_keypoints=n, **({} if thr is None else
                                                          {"detection_threshold": thr})).eval()
@@ -184,6 +192,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
     L = [BEGIN, "## Against ALIKED + LightGlue", ""]
     prune = f" --prune {' '.join(f'{t:g}' for t in args.prune)}" if args.prune else ""
+    prune += f" --exit {' '.join(f'{t:g}' for t in args.exit)}" if args.exit else ""
     L.append(f"Written by `python benches/lightglue.py --server ... --sizes {' '.join(map(str, args.sizes))} "
              f"--tum-pairs {args.tum_pairs} --fill-threshold {args.fill_threshold:g}{prune}` on {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC} "
              f"(commit `{commit}`), {cpu}, {os.cpu_count()} cores, nothing else running. Pairs: Oxford graffiti 1-3 "
@@ -212,6 +221,8 @@ def main() -> None:
                     L.append(f"- {n} keypoints: ALIKED{suffix} ({theirs['kpts']:.0f} keypoints / "
                              f"image) + LightGlue {mode} / {label.replace(' (this service)', '')} "
                              f"({mine['kpts']:.0f}) matching time **{theirs['ms'] / mine['ms']:.2f}x**.")
+    L.append("")
+    L.append(NOTE)
     L.append("")
     L.append(END)
     sec = "\n".join(L)

@@ -459,6 +459,15 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
             }),
         ));
     }
+    for t in [1.5, -0.1, f32::NAN] {
+        cases.push((
+            "options.exit_confidence",
+            opts(proto::MatchOptions {
+                exit_confidence: Some(t),
+                ..Default::default()
+            }),
+        ));
+    }
     let mut long_id = req(Some(good(4)), Some(good(4)));
     long_id.id = "x".repeat(300);
     cases.push(("id", long_id));

@@ -130,6 +130,20 @@ def test_pruning_leaves_pruned_points_unmatched(client):
     assert np.array_equal(same.matches0, full.matches0) and np.array_equal(same.scores0, full.scores0)
 
 
+def test_early_exit_reports_the_layers_run(client):
+    k0, d0, s0, k1, d1, s1 = synthetic_pair(n=64, extra=8, seed=4)
+    info = client.model_info()
+    assert info.default_exit_confidence == 0.0
+    full = client.match(k0, d0, s0, k1, d1, s1)
+    assert full.layers_run == info.bcas_layers
+    # A share of 1 exits only if every point is confident: this pair runs every layer, unchanged.
+    never = client.match(k0, d0, s0, k1, d1, s1, exit_confidence=1.0)
+    assert never.layers_run == info.bcas_layers
+    assert np.array_equal(never.matches0, full.matches0) and np.array_equal(never.scores0, full.scores0)
+    with pytest.raises(InvalidArgumentError, match="options.exit_confidence"):
+        client.match(k0, d0, s0, k1, d1, s1, exit_confidence=1.5)
+
+
 def test_local_shape_errors(client):
     k0, d0, s0, k1, d1, s1 = synthetic_pair(n=8)
     with pytest.raises(ValueError, match="hloc stores D x N"):
