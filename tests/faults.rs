@@ -177,7 +177,12 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
     cfg.limits.max_queued_requests = 6;
     let t = TestServer::start(cfg).await;
     let cases = Cases::load(MODEL);
-    let names = case_names(&cases);
+    // The plain cases: the pruning and early-exit ones are larger and would keep the two
+    // workers busy enough for the storm to refuse every steady request.
+    let names: Vec<String> = case_names(&cases)
+        .into_iter()
+        .filter(|n| cases.prune(n).is_none() && cases.exit_confidence(n).is_none())
+        .collect();
     let work: Vec<Case> = names
         .iter()
         .enumerate()
