@@ -485,7 +485,7 @@ class MaKeGNN(nn.Module):
     def _forward_adaptive(self, data, ratio, k, sinkhorn_iters, threshold, keep, prune,
                           exit_confidence) -> dict:
         kp0, kp1 = data["kpts0"], data["kpts1"]
-        assert kp0.shape[0] == 1, "pruning runs one pair at a time"
+        assert kp0.shape[0] == 1, "pruning and early exit run one pair at a time"
         if len(self.bcas) == 0 or kp0.shape[1] == 0 or kp1.shape[1] == 0:
             out = self.forward(data, ratio, k, sinkhorn_iters, threshold, keep)
             out["layers_run"] = len(self.bcas)

@@ -173,6 +173,11 @@ impl MatchOptions {
         t.is_finite() && (0.0..1.0).contains(&t)
     }
 
+    /// An early-exit share is a fraction in [0, 1].
+    pub(crate) fn valid_exit(t: f32) -> bool {
+        t.is_finite() && (0.0..=1.0).contains(&t)
+    }
+
     /// The defaults of a weights file: `MatchOptions::default()` with the file's calibrated
     /// `match_threshold` and its `prune_threshold` where its metadata carries them
     /// (docs/weights.md).
@@ -180,38 +185,26 @@ impl MatchOptions {
         meta: &std::collections::BTreeMap<String, String>,
     ) -> Result<Self, WeightsError> {
         let mut opts = MatchOptions::default();
-        if let Some(v) = meta.get("match_threshold") {
-            opts.threshold = v
-                .trim()
-                .parse()
-                .ok()
-                .filter(|&t| Self::valid_threshold(t))
-                .ok_or_else(|| WeightsError::BadMetadata {
-                    key: "match_threshold",
-                    value: v.clone(),
-                })?;
+        let get = |key: &'static str, valid: fn(f32) -> bool| {
+            meta.get(key)
+                .map(|v| {
+                    v.trim().parse().ok().filter(|&t| valid(t)).ok_or_else(|| {
+                        WeightsError::BadMetadata {
+                            key,
+                            value: v.clone(),
+                        }
+                    })
+                })
+                .transpose()
+        };
+        if let Some(t) = get("match_threshold", Self::valid_threshold)? {
+            opts.threshold = t;
         }
-        if let Some(v) = meta.get("exit_confidence") {
-            opts.exit_confidence = v
-                .trim()
-                .parse()
-                .ok()
-                .filter(|t: &f32| t.is_finite() && (0.0..=1.0).contains(t))
-                .ok_or_else(|| WeightsError::BadMetadata {
-                    key: "exit_confidence",
-                    value: v.clone(),
-                })?;
+        if let Some(t) = get("prune_threshold", Self::valid_prune)? {
+            opts.prune_threshold = t;
         }
-        if let Some(v) = meta.get("prune_threshold") {
-            opts.prune_threshold = v
-                .trim()
-                .parse()
-                .ok()
-                .filter(|&t| Self::valid_prune(t))
-                .ok_or_else(|| WeightsError::BadMetadata {
-                    key: "prune_threshold",
-                    value: v.clone(),
-                })?;
+        if let Some(t) = get("exit_confidence", Self::valid_exit)? {
+            opts.exit_confidence = t;
         }
         Ok(opts)
     }

@@ -310,7 +310,7 @@ impl Model {
         if o.k == Some(0) {
             return Err(EngineError::invalid("options.k", "must be at least 1"));
         }
-        if !(o.exit_confidence.is_finite() && (0.0..=1.0).contains(&o.exit_confidence)) {
+        if !MatchOptions::valid_exit(o.exit_confidence) {
             return Err(EngineError::invalid(
                 "options.exit_confidence",
                 "must lie in [0, 1]",
@@ -485,6 +485,8 @@ impl Model {
 
         // BCAS + MKACA layers.
         let mut exited = None;
+        // Whether pruning has left any point out (then `ws.active` lists the active ones).
+        let mut pruned = false;
         if !self.bcas.is_empty() {
             let radius = [
                 bcas::nms_radius(&ws.positions[0], m),
@@ -500,7 +502,6 @@ impl Model {
                 ws.alive[s].clear();
                 ws.alive[s].resize(ns[s], true);
             }
-            let mut pruned = false;
             for (l, (pred, mk)) in self.bcas.iter().zip(&self.mkaca).enumerate() {
                 check()?;
                 let bcas_start = Instant::now();
@@ -600,9 +601,6 @@ impl Model {
         let mut asg = match exited {
             Some(asg) => asg,
             None => {
-                let pruned = !self.bcas.is_empty()
-                    && opts.prune_threshold > 0.0
-                    && (ws.active[0].len() < m || ws.active[1].len() < n);
                 let active = pruned.then_some([&ws.active[0][..], &ws.active[1][..]]);
                 let asg = self.match_points(
                     [&*f0, &*f1],
