@@ -349,7 +349,7 @@ class MaKeGNN(nn.Module):
 
     @torch.no_grad()
     def init_for_matching(self, proj_scale: float = 14.0, qk_gain: float = 1.0,
-                          cross_identity: float = 0.0) -> None:
+                          cross_identity: float = 0.0, self_identity: float = 0.0) -> None:
         """Training initialisation (not part of the architecture): every residual branch starts
         at zero (the last linear layer of the encoder and of each G's MLP is zero-initialised,
         weights as well as biases) and the final projection is a scaled identity. The untrained
@@ -366,8 +366,14 @@ class MaKeGNN(nn.Module):
         ``cross_identity`` = a > 0 starts every cross-image attention (ICA cross, MKACA inter) as
         a soft nearest-neighbour lookup: W_q = W_k = a x the identity (zero biases), so head h's
         logit is a^2 <x_i, y_j>_h / sqrt(d) over its own block of descriptor channels, the same
-        scaled-cosine head start the final projection gets. Within-image attention keeps
-        PyTorch's init (an identity there would only attend to the point itself).
+        scaled-cosine head start the final projection gets.
+
+        ``self_identity`` = b > 0 starts the within-image attentions (ICA self, MKACA infuse,
+        refine and intra) the same way, W_q = W_k = b x the identity: each point attends to the
+        points of its own image whose descriptors look alike, itself the most. A small b keeps
+        that focus mild (b = 8: logits b^2 <x_i, x_j>_h / sqrt(d), about 2.8 for the point
+        itself against 1.4 for a descriptor at cosine 0.5); at 0 they keep PyTorch's init, whose
+        logits differ by about 1e-3 across keys (a plain mean, with almost no gradient).
         """
         nn.init.zeros_(self.kenc.lins[-1].weight)
         for mod in self.modules():
@@ -384,6 +390,15 @@ class MaKeGNN(nn.Module):
                 for lin in (att.q, att.k):
                     lin.weight.copy_(eye)
                     nn.init.zeros_(lin.bias)
+        if self_identity > 0:
+            eye = self_identity * torch.eye(self.cfg.descriptor_dim)
+            within = [layer.self_attn.attn for layer in self.ica]
+            within += [blk.attn for layer in self.mkaca
+                       for blk in (layer.infuse, layer.refine, layer.intra)]
+            for att in within:
+                for lin in (att.q, att.k):
+                    lin.weight.copy_(eye)
+                    nn.init.zeros_(lin.bias)
         dim = self.cfg.descriptor_dim
         self.final_proj.weight.copy_(proj_scale * torch.eye(dim))
         nn.init.zeros_(self.final_proj.bias)
@@ -397,7 +412,8 @@ class MaKeGNN(nn.Module):
 
     def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
                 sinkhorn_iters: int = 100, threshold: float = DEFAULT_THRESHOLD,
-                keep: bool = False, prune: float = 0.0, exit_confidence: float = 0.0) -> dict:
+                keep: bool = False, prune: float = 0.0, exit_confidence: float = 0.0,
+                deep: tuple[int, ...] = ()) -> dict:
         """data: kpts0/1 (B, n, 2) pixels, size0/1 (B, 2) = (W, H), desc0/1 (B, n, D),
         optional scores0/1 (B, n). Returns log_P, matches, scores, gammas (per BCAS layer),
         sampled indices; with keep=True also the intermediate features.
@@ -414,7 +430,11 @@ class MaKeGNN(nn.Module):
         share >= a of the (active) points of both images is confident (one column or row of the
         plan, a match or the dustbin, holds >= EXIT_POINT_CONFIDENCE of its mass), that plan is
         the answer and the later layers do not run. ``layers_run`` counts the BCAS+MKACA layers
-        run."""
+        run.
+
+        ``deep`` (training): after each MKACA layer listed (0-based), the log assignment of that
+        layer's features by the same final projection, dustbin and Sinkhorn, in
+        ``log_p_layers`` (deep supervision: what early exit answers with)."""
         if prune > 0 or exit_confidence > 0:
             return self._forward_adaptive(data, ratio, k, sinkhorn_iters, threshold, keep, prune,
                                           exit_confidence)
@@ -456,7 +476,7 @@ class MaKeGNN(nn.Module):
                    for i in range(b)]
         g0 = f0.new_ones((b, m))
         g1 = f1.new_ones((b, n))
-        for bcas, mkaca in zip(self.bcas, self.mkaca):
+        for l, (bcas, mkaca) in enumerate(zip(self.bcas, self.mkaca)):
             g0, g1 = bcas(f0, f1, g0, g1)
             with torch.no_grad():
                 i0 = torch.stack([sample_matchable(p0[i], g0[i], r0[i], k0, nb0[i])
@@ -468,6 +488,9 @@ class MaKeGNN(nn.Module):
             f0, f1 = mkaca(f0, f1, g0, g1, i0, i1)
             if keep:
                 out["feats"].append((f0, f1))
+            if l in deep and l < len(self.bcas) - 1:
+                out.setdefault("log_p_layers", []).append(optimal_matching(
+                    self.final_proj(f0), self.final_proj(f1), self.bin_score, sinkhorn_iters))
         log_p = optimal_matching(self.final_proj(f0), self.final_proj(f1), self.bin_score,
                                  sinkhorn_iters)
         out["log_p"] = log_p

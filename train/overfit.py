@@ -77,6 +77,7 @@ def main() -> None:
                                                    D.train_photos(photo_set="v4"))]
     model = T.build_model(args, T.make_config("paper"))
     opt = T.build_optimizer(model, args)
+    deep = T.deep_layers(args, len(model.bcas))
     model.train()
     rows = []
 
@@ -98,7 +99,7 @@ def main() -> None:
         for p in pairs:
             b = T.to_batch([p])
             with torch.autocast("cpu", dtype=torch.bfloat16):
-                out = model(b, ratio=T.TRAIN_RATIO, sinkhorn_iters=100)
+                out = model(b, ratio=T.TRAIN_RATIO, sinkhorn_iters=100, deep=deep)
                 loss, parts = T.compute_loss(out, b)
             (loss / len(pairs)).backward()
             lm += parts["loss_match"] / len(pairs)

@@ -42,7 +42,7 @@ from diagnostics import summarise_entropy  # noqa: E402
 from eval import nn_match  # noqa: E402
 from export import save_model  # noqa: E402
 import model as model_module  # noqa: E402
-from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
+from model import DEFAULT_THRESHOLD, Config, MaKeGNN, exit_layers  # noqa: E402
 
 EPS = 1e-6
 DEVICE = torch.device("cpu")  # --device
@@ -102,21 +102,28 @@ def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
 
 CLS_WEIGHT, CLS_REDUCE = 1.0, "mean"  # --cls-weight, --cls-reduce
+DEEP_WEIGHT = 0.0  # --deep-weight
 
 
 def compute_loss(out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
-    """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls). the design's (docs/model.md) loss is weight
+    """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls) + DEEP_WEIGHT x the mean
+    L_match of the intermediate assignments (``log_p_layers``, deep supervision). the design's (docs/model.md) loss is weight
     5 with the sum (30 x one layer's L_cls); the recipe averages the layers at weight 1, so the
     near-chance classification terms no longer swamp the matching loss's gradient."""
     gt0, gt1 = batch["gt_matches0"], batch["gt_matches1"]
     lm = match_loss(out["log_p"], gt0, gt1)
+    ld = [match_loss(lp, gt0, gt1) for lp in out.get("log_p_layers", [])]
+    ldeep = torch.stack(ld).mean() if ld else lm.new_zeros(())
     gt_cat = torch.cat([gt0, gt1], 1)
     lc = [balanced_bce(torch.cat([g0, g1], 1), gt_cat) for g0, g1 in out["gammas"]]
     if lc:
         lcls = torch.stack(lc).mean() if CLS_REDUCE == "mean" else torch.stack(lc).sum()
     else:
         lcls = lm.new_zeros(())
-    return lm + CLS_WEIGHT * lcls, {"loss_match": lm.item(), "loss_cls": lcls.item()}
+    parts = {"loss_match": lm.item(), "loss_cls": lcls.item()}
+    if ld:
+        parts["loss_deep"] = ldeep.item()
+    return lm + CLS_WEIGHT * lcls + DEEP_WEIGHT * ldeep, parts
 
 
 def match_counts(pred0: torch.Tensor, gt0: torch.Tensor) -> tuple[int, int, int]:
@@ -478,6 +485,12 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
                     "(HeadTemperature; 0: off)")
     ap.add_argument("--lr-temp", type=float, default=1e-2,
                     help="learning rate of the attention temperatures (log scale)")
+    ap.add_argument("--self-identity", type=float, default=0.0, metavar="B",
+                    help="init: within-image attention q/k weights B x identity (ICA self, MKACA "
+                    "infuse/refine/intra; model.init_for_matching); 0: PyTorch's init x --qk-gain")
+    ap.add_argument("--deep-weight", type=float, default=0.0, metavar="W",
+                    help="deep supervision: W x the mean matching loss of the assignments after "
+                    "the early-exit layers (model.exit_layers: 2-4 of 6), same head and Sinkhorn")
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: none)")
     ap.add_argument("--cls-weight", type=float, default=1.0)
     ap.add_argument("--cls-reduce", choices=["mean", "sum"], default="mean",
@@ -492,7 +505,8 @@ def build_model(args, cfg: Config) -> MaKeGNN:
     torch.manual_seed(args.seed)
     model = MaKeGNN(cfg)
     if args.init == "matching":
-        model.init_for_matching(14.0, qk_gain=args.qk_gain, cross_identity=args.cross_identity)
+        model.init_for_matching(14.0, qk_gain=args.qk_gain, cross_identity=args.cross_identity,
+                                self_identity=args.self_identity)
     if args.proj_reparam:
         add_proj_reparam(model)
     if args.attn_temp > 0:
@@ -501,8 +515,13 @@ def build_model(args, cfg: Config) -> MaKeGNN:
 
 
 def set_loss_weights(args) -> None:
-    global CLS_WEIGHT, CLS_REDUCE
-    CLS_WEIGHT, CLS_REDUCE = args.cls_weight, args.cls_reduce
+    global CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT
+    CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT = args.cls_weight, args.cls_reduce, args.deep_weight
+
+
+def deep_layers(args, layers: int) -> tuple[int, ...]:
+    """The MKACA layers whose assignments the loss supervises (--deep-weight > 0)."""
+    return tuple(exit_layers(layers)) if args.deep_weight > 0 else ()
 
 
 def main() -> None:
@@ -569,6 +588,7 @@ def main() -> None:
 
     cfg = make_config(args.config)
     model = build_model(args, cfg)
+    deep = deep_layers(args, len(model.bcas))
     init_state = {kk: v.detach().clone() for kk, v in plain_copy(model).state_dict().items()}
     opt = build_optimizer(model, args)
     rng = np.random.default_rng([args.seed, 987654321])
@@ -674,7 +694,8 @@ def main() -> None:
                 continue  # in training mode needs more than one point
             batch = to_batch([pair])
             with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-                out = model(batch, ratio=TRAIN_RATIO, sinkhorn_iters=args.sinkhorn_iters)
+                out = model(batch, ratio=TRAIN_RATIO, sinkhorn_iters=args.sinkhorn_iters,
+                            deep=deep)
                 loss, parts = compute_loss(out, batch)
             if torch.isfinite(loss):
                 (loss / args.accum).backward()
@@ -690,6 +711,7 @@ def main() -> None:
             acc["loss"] += loss.item()
             acc["loss_match"] += parts["loss_match"]
             acc["loss_cls"] += parts["loss_cls"]
+            acc["loss_deep"] = acc.get("loss_deep", 0.0) + parts.get("loss_deep", 0.0)
             acc["n"] += 1
         if ok:
             for kk, v in grad_norms(model).items():
@@ -712,6 +734,7 @@ def main() -> None:
             row = {"step": step, "loss": acc["loss"] / max(1, acc["n"]),
                    "loss_match": acc["loss_match"] / max(1, acc["n"]),
                    "loss_cls": acc["loss_cls"] / max(1, acc["n"]),
+                   **({"loss_deep": acc["loss_deep"] / max(1, acc["n"])} if deep else {}),
                    "precision": acc["correct"] / max(1, acc["pred"]),
                    "recall": acc["correct"] / max(1, acc["gt"]),
                    "lr": lr, "s_per_step": dt / acc["steps"],
