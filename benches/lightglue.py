@@ -43,7 +43,7 @@ BEGIN, END = "<!-- lightglue:begin -->", "<!-- lightglue:end -->"
 # ALIKED's detection threshold for the rows whose keypoint count is the budget (like RootSIFT's).
 FILL_THRESHOLD = 1e-3
 OURS = "RootSIFT + MaKeGNN (this service)"
-NOTE = ("Read the keypoint columns with the times: OpenCV SIFT finds fewer than 2048 keypoints on the 640x480 TUM frames (the 2048 rows' mean is what it found), ALIKED at its default threshold fewer than either budget. LightGlue is far more precise (97-98% against 81-82%). Pruning and early exit are untrained options (the model card has their accuracy cost on the held-out warps); early exit's checks cost more here than the layers they save, since few pairs are confident enough to stop.")
+NOTE = ("Read the keypoint columns with the times: OpenCV SIFT finds fewer than 2048 keypoints on the 640x480 TUM frames (the 2048 rows' mean is what it found), ALIKED at its default threshold fewer than either budget. LightGlue is far more precise (97-98% against 82-83%). Early exit answers with the assignment the shipped weights were trained to give after layers 3-5 (on the held-out warps it stops early on 91 of 100 pairs at no loss of pose accuracy, model card), but here each check is an optimal matching of all the points, which at these sizes costs more than the MKACA layers it saves, so exit is slower than the full model; pruning at 0.05 takes out too few points to change the time.")
 
 
 def dev_pairs(tum_pairs: int):

@@ -13,7 +13,8 @@ mean corner error at 1/3/5/10 px (cv2.findHomography, 3 px, RANSAC and USAC-MAGS
 seeded 0 per call), pose AUC of max(angle error R, angle error t) at 5/10/20 degrees (essential
 matrix, RANSAC and USAC-MAGSAC, 1 px / mean focal, conf 0.99999). Models are also reported at the
 --sweep match thresholds, and every model minus every baseline with a 95% paired-bootstrap
-interval over pairs (``paired_deltas``).
+interval over pairs (``paired_deltas``). ``--ransac-full`` adds a RANSAC that runs all its
+iterations (``RANSAC_FULL``: the adaptive stop gives a matcher with few outliers few hypotheses).
 ``--weights`` takes safetensors files or training checkpoints, optionally as LABEL=PATH, repeated.
 """
 
@@ -39,7 +40,12 @@ from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 DEV = os.path.join(D.DATA_ROOT, "dev")
 # every AUC is reported per estimator: result key -> OpenCV method
-ESTIMATORS = [("err", cv2.RANSAC), ("err_magsac", cv2.USAC_MAGSAC)]
+ESTIMATORS = [("err", "RANSAC", cv2.RANSAC, None), ("err_magsac", "USAC-MAGSAC", cv2.USAC_MAGSAC, None)]
+# --ransac-full: RANSAC that runs all its iterations. At the evaluation's confidence (0.9999
+# homographies, 0.99999 poses) RANSAC stops after about log(1e-4) / log(1 - w^s) samples for an
+# inlier share w, so a matcher with few outliers is estimated from a few dozen hypotheses and a
+# matcher with many from hundreds: this estimator tells the matches apart from that stopping rule.
+RANSAC_FULL = ("err_ransac_full", "RANSAC, all iterations", cv2.RANSAC, 1.0 - 1e-15)
 # bands (px, symmetric reprojection error) the wrong matches of a homography set are counted in:
 # near misses (3-10 px) pass a 3 px RANSAC as inliers more easily than far outliers
 WRONG_BANDS = [D.MATCH_PX, 5.0, 10.0, 30.0, np.inf]
@@ -207,11 +213,12 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
     w, h = pair["f0"]["size"]
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
     errs = {}
-    for key, method in ESTIMATORS:
+    for key, _, method, conf in ESTIMATORS:
         cerr = np.inf
         if len(i) >= 4:
             cv2.setRNGSeed(0)
-            Hest, _ = cv2.findHomography(p0, p1, method, 3.0, maxIters=10000, confidence=0.9999)
+            Hest, _ = cv2.findHomography(p0, p1, method, 3.0, maxIters=10000,
+                                         confidence=conf or 0.9999)
             if Hest is not None:
                 a, _ = D.warp_points(Hest, corners)
                 b, _ = D.warp_points(H, corners)
@@ -277,8 +284,9 @@ def pose_metrics(pair: dict, m0: np.ndarray) -> dict:
     T = pair["T"]
     correct = epipolar_error(n0, n1, T) < 5e-4 if len(i) else np.zeros(0, bool)
     errs = {}
-    for key, method in ESTIMATORS:
-        ret = estimate_pose(n0, n1, pair["K0"], pair["K1"], method=method)
+    for key, _, method, conf in ESTIMATORS:
+        ret = estimate_pose(n0, n1, pair["K0"], pair["K1"], method=method,
+                            conf=conf or 0.99999)
         err = np.inf
         if ret is not None:
             R, t = ret
@@ -318,15 +326,15 @@ def run(sets, methods, threshold: float, sweep: list[float]):
 
 
 def summarise(res):
-    lines = ["| set | method | pairs | matches | precision | recall | matching score "
-             "| AUC (RANSAC) | AUC (USAC-MAGSAC) | s/pair |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | method | pairs | matches | precision | recall | matching score | "
+             + "".join(f"AUC ({label}) | " for _, label, _, _ in ESTIMATORS) + "s/pair |",
+             "|---|---|---|---|---|---|---|" + "---|" * len(ESTIMATORS) + "---|"]
     for (s, m), r in res.items():
         rows = r["rows"]
         th, unit = ([1, 3, 5, 10], " (@1/3/5/10 px)") if r["kind"] == "H" else \
             ([5, 10, 20], " (@5/10/20 deg)")
         astr = " | ".join(" / ".join(f"{100 * x:.1f}" for x in auc([x[key] for x in rows], th))
-                          + unit for key, _ in ESTIMATORS)
+                          + unit for key, _, _, _ in ESTIMATORS)
         rec = np.mean([x["recall"] for x in rows])
         lines.append(f"| {s} | {m} | {len(rows)} | {np.mean([x['matches'] for x in rows]):.0f} | "
                      f"{100 * np.mean([x['precision'] for x in rows]):.1f} | "
@@ -339,16 +347,16 @@ def error_bands(res) -> str:
     """Homography sets: correct and wrong matches per pair, the wrong ones by reprojection error
     (WRONG_BANDS), and the share of pairs each estimator gets within 1 and 3 px mean corner
     error: what the AUC@3px differences are made of."""
-    lines = ["| set | method | correct / pair | wrong / pair: 3-5 px | 5-10 px | 10-30 px | >= 30 px "
-             "| pairs < 1 / < 3 px (RANSAC) | pairs < 1 / < 3 px (USAC-MAGSAC) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | method | correct / pair | wrong / pair: 3-5 px | 5-10 px | 10-30 px | >= 30 px | "
+             + "".join(f"pairs < 1 / < 3 px ({label}) | " for _, label, _, _ in ESTIMATORS),
+             "|---|---|---|---|---|---|---|" + "---|" * len(ESTIMATORS)]
     for (s, m), r in res.items():
         if r["kind"] != "H":
             continue
         rows = r["rows"]
         w = np.mean([x["wrong_bands"] for x in rows], 0)
         est = " | ".join(" / ".join(f"{100 * np.mean([x[key] < t for x in rows]):.0f}%"
-                                    for t in (1, 3)) for key, _ in ESTIMATORS)
+                                    for t in (1, 3)) for key, _, _, _ in ESTIMATORS)
         lines.append(f"| {s} | {m} | {np.mean([x['correct'] for x in rows]):.1f} | "
                      + " | ".join(f"{v:.1f}" for v in w) + f" | {est} |")
     return "\n".join(lines)
@@ -358,7 +366,7 @@ def _delta_cells(rm, rb, idx, th) -> list[str]:
     """Method rm minus method rb on the same pairs: precision and each estimator's AUC at th, with
     the paired-bootstrap interval over the resamples idx."""
     cells = []
-    for key in ["precision", *[k for k, _ in ESTIMATORS]]:
+    for key in ["precision", *[k for k, _, _, _ in ESTIMATORS]]:
         a = np.array([x[key] for x in rm["rows"]], np.float64)
         c = np.array([x[key] for x in rb["rows"]], np.float64)
         if key == "precision":
@@ -381,8 +389,9 @@ def paired_deltas(res, swept, resamples: int = 2000, seed: int = 0,
     fewer than 10 pairs are left out. P(>0) is the share of resamples where the model is ahead.
     ``pruned`` maps a pruned model's label to its full model's: those rows compare the two."""
     rng = np.random.default_rng(seed)
-    lines = ["| set | model | baseline | pairs | precision | AUC RANSAC | AUC USAC-MAGSAC |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| set | model | baseline | pairs | precision | "
+             + "".join(f"AUC {label} | " for _, label, _, _ in ESTIMATORS),
+             "|---|---|---|---|---|" + "---|" * len(ESTIMATORS)]
     models = {**{k: v for k, v in res.items() if v["scored"]}, **swept}
     for (s, b), rb in res.items():
         if rb["scored"] or len(rb["rows"]) < 10:
@@ -456,7 +465,11 @@ def main() -> None:
     ap.add_argument("--exit", default="",
                     help="early-exit shares (docs/model.md \"Early exit\"), e.g. 0.8,0.9: each "
                     "weights file also runs with each, compared with itself without")
+    ap.add_argument("--ransac-full", action="store_true",
+                    help="also estimate with a RANSAC that runs all its iterations (RANSAC_FULL)")
     args = ap.parse_args()
+    if args.ransac_full:
+        ESTIMATORS.append(RANSAC_FULL)
     sweep = [float(x) for x in args.sweep.split(",") if x]
     t = time.time()
     want = args.sets.split(",")
