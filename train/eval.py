@@ -465,6 +465,8 @@ def main() -> None:
     ap.add_argument("--exit", default="",
                     help="early-exit shares (docs/model.md \"Early exit\"), e.g. 0.8,0.9: each "
                     "weights file also runs with each, compared with itself without")
+    ap.add_argument("--exit-prune", default="",
+                    help="early exit and pruning together, SHARE/THRESHOLD pairs, e.g. 0.3/0.1")
     ap.add_argument("--ransac-full", action="store_true",
                     help="also estimate with a RANSAC that runs all its iterations (RANSAC_FULL)")
     args = ap.parse_args()
@@ -502,6 +504,12 @@ def main() -> None:
             pruned[f"{label} exit {te:g}"] = label
             methods[f"{label} exit {te:g}"] = model_matcher(
                 model, args.ratio, min([args.threshold, *sweep]), exit_confidence=te)
+        for both in [x for x in args.exit_prune.split(",") if x]:
+            te, tp = (float(v) for v in both.split("/"))
+            name = f"{label} exit {te:g} + prune {tp:g}"
+            pruned[name] = label
+            methods[name] = model_matcher(model, args.ratio, min([args.threshold, *sweep]),
+                                          prune=tp, exit_confidence=te)
     res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)
     runs = {name: fn.layers_run for name, fn in methods.items() if getattr(fn, "layers_run", None)}

@@ -426,10 +426,11 @@ class MaKeGNN(nn.Module):
         at the end. Everything else has the unpruned shapes.
 
         ``exit_confidence`` = a > 0 (inference, B = 1; docs/model.md "Early exit"): after each
-        MKACA layer of ``exit_layers``, the optimal matching of that layer's features; when a
-        share >= a of the (active) points of both images is confident (one column or row of the
-        plan, a match or the dustbin, holds >= EXIT_POINT_CONFIDENCE of its mass), that plan is
-        the answer and the later layers do not run. ``layers_run`` counts the BCAS+MKACA layers
+        MKACA layer of ``exit_layers``, the plan of that layer's features after
+        EXIT_CHECK_ITERATIONS Sinkhorn iterations; when a share >= a of the (active) points of
+        both images is confident there (one column or row of the plan, a match or the dustbin,
+        holds >= EXIT_POINT_CONFIDENCE of its mass), the full optimal matching of those features
+        is the answer and the later layers do not run. ``layers_run`` counts the BCAS+MKACA layers
         run.
 
         ``deep`` (training): after each MKACA layer listed (0-based), the log assignment of that
@@ -549,14 +550,17 @@ class MaKeGNN(nn.Module):
             if keep:
                 out["feats"].append(tuple(f))
             if l in checks:
+                # The check decides on the first EXIT_CHECK_ITERATIONS Sinkhorn iterations; on
+                # exit the answer is the full matching of these features (the engine continues
+                # the same Sinkhorn, which gives the same plan).
                 act = [torch.nonzero(a).squeeze(1) for a in alive]
-                lp = optimal_matching(self.final_proj(f[0][:, act[0]]),
-                                      self.final_proj(f[1][:, act[1]]), self.bin_score,
-                                      sinkhorn_iters)
+                md = [self.final_proj(f[i][:, act[i]]) for i in range(2)]
+                lp = optimal_matching(md[0], md[1], self.bin_score,
+                                      min(EXIT_CHECK_ITERATIONS, sinkhorn_iters))
                 share = confident_share(lp)
                 out.setdefault("exit_checks", []).append((l, share, lp))
                 if share >= exit_confidence:
-                    log_p = lp
+                    log_p = optimal_matching(md[0], md[1], self.bin_score, sinkhorn_iters)
                     break
         act = [torch.nonzero(a).squeeze(1) for a in alive]
         if log_p is None:
@@ -579,6 +583,9 @@ class MaKeGNN(nn.Module):
 # Early exit: a point is confident when one entry of its row (image A) or column (image B) of
 # the plan, a real match or the dustbin, holds at least this much of its mass (which is 1).
 EXIT_POINT_CONFIDENCE = 0.9
+# Early exit: a check decides on the plan after this many Sinkhorn iterations (or fewer, if the
+# matching runs fewer).
+EXIT_CHECK_ITERATIONS = 20
 
 
 def exit_layers(layers: int) -> list[int]:

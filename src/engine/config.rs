@@ -140,6 +140,10 @@ pub struct MatchOptions {
 /// the plan, a real match or the dustbin, holds at least this share of its mass.
 pub const EXIT_POINT_CONFIDENCE: f32 = 0.9;
 
+/// Early exit: a check decides on the plan after this many Sinkhorn iterations (or the
+/// request's, if fewer); when it exits, the same Sinkhorn goes on to the request's iterations.
+pub const EXIT_CHECK_ITERATIONS: usize = 20;
+
 /// The BCAS + MKACA layers (0-based) after which early exit is checked: from the middle one to
 /// the last but one (2, 3 and 4 of 6).
 pub fn exit_layers(layers: usize) -> std::ops::Range<usize> {

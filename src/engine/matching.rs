@@ -129,7 +129,13 @@ impl Matcher {
             });
     }
 
-    /// Match two images' final features (`f0`: m x D, `f1`: n x D), m, n >= 1.
+    /// Match two images' final features (`f0`: m x D, `f1`: n x D), m, n >= 1: [`prepare`],
+    /// [`run`] to `iters`, [`assignment`].
+    ///
+    /// [`prepare`]: Matcher::prepare
+    /// [`run`]: Matcher::run
+    /// [`assignment`]: Matcher::assignment
+    #[cfg(test)]
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -144,48 +150,111 @@ impl Matcher {
         bufs: &mut SinkBufs,
         stop: &dyn Interrupt,
     ) -> Result<Assignment, EngineError> {
+        let mut plan = self.prepare(f0, m, f1, n, kind, bufs);
+        self.run(&mut plan, iters, tol, bufs, stop)?;
+        Ok(self.assignment(&plan, threshold, bufs))
+    }
+
+    /// Project both images' features and fill the score matrix (in `bufs`); no Sinkhorn
+    /// iteration has run yet.
+    pub fn prepare(
+        &self,
+        f0: &[f32],
+        m: usize,
+        f1: &[f32],
+        n: usize,
+        kind: SinkhornKind,
+        bufs: &mut SinkBufs,
+    ) -> Plan {
         let dim = self.proj.n_out;
         let [b0, b1] = &mut bufs.md;
         let md0 = grow(b0, m * dim);
         self.proj.apply(f0, m, md0);
         let md1 = grow(b1, n * dim);
         self.proj.apply(f1, n, md1);
+        let log_domain = kind == SinkhornKind::LogDomain;
+        let kmat = grow(&mut bufs.k, (m + 1) * (n + 1));
+        let rmax = grow(&mut bufs.rmax, m + 1);
+        self.scores(md0, md1, m, n, kmat, rmax, !log_domain);
+        Plan {
+            m,
+            n,
+            log_domain,
+            done: 0,
+            settled: false,
+        }
+    }
+
+    /// Continue the plan's Sinkhorn up to `iters` iterations in all (or until every row
+    /// marginal is within `tol`). Running to t1 and then on to t2 gives bit for bit what one run
+    /// to t2 gives. When the scaling form leaves the f32 range, the log-domain form restarts
+    /// from the first iteration, as a single run would.
+    pub fn run(
+        &self,
+        plan: &mut Plan,
+        iters: usize,
+        tol: f32,
+        bufs: &mut SinkBufs,
+        stop: &dyn Interrupt,
+    ) -> Result<(), EngineError> {
+        if plan.settled || plan.done >= iters {
+            return Ok(());
+        }
+        let (m, n) = (plan.m, plan.n);
         let (h, w) = (m + 1, n + 1);
-        let kmat = grow(&mut bufs.k, h * w);
-        let rmax = grow(&mut bufs.rmax, h);
         let nchunks = h.div_ceil(SROWS);
-        let norm = -((m + n) as f64).ln();
-        let mut log_domain = kind == SinkhornKind::LogDomain;
-        let mut done = 0;
-        if !log_domain {
-            self.scores(md0, md1, m, n, kmat, rmax, true);
+        if !plan.log_domain {
             let a = grow(&mut bufs.a, h);
             let b = grow(&mut bufs.b, w);
             let partial = grow(&mut bufs.partial, nchunks * w);
             let err = grow(&mut bufs.err, nchunks);
-            match sinkhorn_scaling(kmat, m, n, iters, tol, a, b, partial, err, stop) {
-                Outcome::Converged(t) => done = t,
-                Outcome::OutOfRange => log_domain = true,
+            let k = &bufs.k[..h * w];
+            match sinkhorn_scaling(k, m, n, plan.done, iters, tol, a, b, partial, err, stop) {
+                Outcome::Ran { to, converged } => {
+                    plan.done = to;
+                    plan.settled = converged;
+                    return Ok(());
+                }
+                Outcome::OutOfRange => {
+                    plan.log_domain = true;
+                    plan.done = 0;
+                    let dim = self.proj.n_out;
+                    let [b0, b1] = &bufs.md;
+                    let kmat = grow(&mut bufs.k, h * w);
+                    let rmax = grow(&mut bufs.rmax, h);
+                    self.scores(&b0[..m * dim], &b1[..n * dim], m, n, kmat, rmax, false);
+                }
                 Outcome::Interrupted => return Err(EngineError::Interrupted),
             }
         }
-        if log_domain {
-            self.scores(md0, md1, m, n, kmat, rmax, false);
-            let u = grow(&mut bufs.a, h);
-            let v = grow(&mut bufs.b, w);
-            let partial = grow(&mut bufs.partial, 2 * (nchunks + 1) * w);
-            let err = grow(&mut bufs.err, nchunks);
-            done = sinkhorn_log(kmat, m, n, iters, tol, u, v, partial, err, stop)?;
-        }
+        let u = grow(&mut bufs.a, h);
+        let v = grow(&mut bufs.b, w);
+        let partial = grow(&mut bufs.partial, 2 * (nchunks + 1) * w);
+        let err = grow(&mut bufs.err, nchunks);
+        let z = &bufs.k[..h * w];
+        let (to, converged) =
+            sinkhorn_log(z, m, n, plan.done, iters, tol, u, v, partial, err, stop)?;
+        plan.done = to;
+        plan.settled = converged;
+        Ok(())
+    }
+
+    /// The mutual matches above `threshold` of the plan as it stands (see [`extract`]).
+    pub fn assignment(&self, plan: &Plan, threshold: f32, bufs: &mut SinkBufs) -> Assignment {
+        let (m, n) = (plan.m, plan.n);
+        let (h, w) = (m + 1, n + 1);
+        let nchunks = h.div_ceil(SROWS);
         let partial = grow(&mut bufs.partial, nchunks * w);
         let pidx = &mut bufs.pidx;
         if pidx.len() < nchunks * w {
             pidx.resize(nchunks * w, 0);
         }
+        let pidx = &mut pidx[..nchunks * w];
+        let kmat = &bufs.k[..h * w];
         let (a, b) = (&bufs.a[..h], &bufs.b[..w]);
-        let mut out = if log_domain {
+        let norm = -((m + n) as f64).ln();
+        let mut out = if plan.log_domain {
             // log P = Z + u + v - norm.
-            let pidx = &mut pidx[..nchunks * w];
             let prob = |i: usize, j: usize, z: f32| ((z + a[i] + b[j]) as f64 - norm).exp() as f32;
             extract(
                 kmat,
@@ -205,17 +274,29 @@ impl Matcher {
                 m,
                 n,
                 partial,
-                &mut pidx[..nchunks * w],
+                pidx,
                 threshold,
                 |_, j, kv| kv * b[j],
                 |i, _, kv| kv * a[i],
                 |i, j, kv| kv * a[i] * b[j] * s,
             )
         };
-        out.iterations = done;
-        out.log_domain = log_domain;
-        Ok(out)
+        out.iterations = plan.done;
+        out.log_domain = plan.log_domain;
+        out
     }
+}
+
+/// A pair's optimal matching in progress ([`Matcher::prepare`]): its score matrix lives in the
+/// [`SinkBufs`] it was prepared in, and Sinkhorn has run `done` iterations there.
+#[derive(Clone, Copy, Debug)]
+pub struct Plan {
+    m: usize,
+    n: usize,
+    log_domain: bool,
+    done: usize,
+    /// Stopped at the tolerance: more iterations would not run.
+    settled: bool,
 }
 
 /// An assignment over the active points of a pruned pair (`active[s]`: their indices in image s,
@@ -262,20 +343,23 @@ fn converged(err: &[f32], tol: f32) -> bool {
 
 /// How the scaling-form loop ended.
 enum Outcome {
-    /// Ran this many iterations (stopped at the tolerance or at the budget).
-    Converged(usize),
+    /// Ran up to iteration `to` (of all the plan's runs), stopping early at the tolerance when
+    /// `converged`.
+    Ran { to: usize, converged: bool },
     /// A scale left the f32 range.
     OutOfRange,
     /// The caller's interrupt fired.
     Interrupted,
 }
 
-/// Scaling-form Sinkhorn.
+/// Scaling-form Sinkhorn, iterations `start..iters` (from `a`, `b` as iteration `start` left
+/// them; `start` = 0 initialises them).
 #[allow(clippy::too_many_arguments)]
 fn sinkhorn_scaling(
     k: &[f32],
     m: usize,
     n: usize,
+    start: usize,
     iters: usize,
     tol: f32,
     a: &mut [f32],
@@ -288,9 +372,11 @@ fn sinkhorn_scaling(
     let mn = (m + n) as f32;
     let mu = |i: usize| if i < m { 1.0 / mn } else { n as f32 / mn };
     let nu = |j: usize| if j < n { 1.0 / mn } else { m as f32 / mn };
-    b.fill(1.0);
-    a.fill(0.0);
-    for t in 0..iters {
+    if start == 0 {
+        b.fill(1.0);
+        a.fill(0.0);
+    }
+    for t in start..iters {
         if stop.interrupted() {
             return Outcome::Interrupted;
         }
@@ -340,10 +426,16 @@ fn sinkhorn_scaling(
             return Outcome::OutOfRange;
         }
         if converged(err, tol) {
-            return Outcome::Converged(t + 1);
+            return Outcome::Ran {
+                to: t + 1,
+                converged: true,
+            };
         }
     }
-    Outcome::Converged(iters)
+    Outcome::Ran {
+        to: iters.max(start),
+        converged: false,
+    }
 }
 
 /// Log-domain Sinkhorn on Z (the reference algorithm; used when the scaling form leaves the f32
@@ -357,6 +449,7 @@ fn sinkhorn_log(
     z: &[f32],
     m: usize,
     n: usize,
+    start: usize,
     iters: usize,
     tol: f32,
     u: &mut [f32],
@@ -364,19 +457,21 @@ fn sinkhorn_log(
     partial: &mut [f32],
     err: &mut [f32],
     stop: &dyn Interrupt,
-) -> Result<usize, EngineError> {
+) -> Result<(usize, bool), EngineError> {
     let (h, w) = (m + 1, n + 1);
     let norm = -((m + n) as f64).ln();
     let log_mu = |i: usize| if i < m { norm } else { (n as f64).ln() + norm } as f32;
     let log_nu = |j: usize| if j < n { norm } else { (m as f64).ln() + norm } as f32;
-    u.fill(0.0);
-    v.fill(0.0);
+    if start == 0 {
+        u.fill(0.0);
+        v.fill(0.0);
+    }
     let nch = h.div_ceil(SROWS);
     let (pmax, rest) = partial.split_at_mut(nch * w);
     let (psum, rest) = rest.split_at_mut(nch * w);
     let (cmax, csum) = rest.split_at_mut(w);
     let csum = &mut csum[..w];
-    for t in 0..iters {
+    for t in start..iters {
         if stop.interrupted() {
             return Err(EngineError::Interrupted);
         }
@@ -435,10 +530,10 @@ fn sinkhorn_log(
                 }
             });
         if converged(err, tol) {
-            return Ok(t + 1);
+            return Ok((t + 1, true));
         }
     }
-    Ok(iters)
+    Ok((iters.max(start), false))
 }
 
 /// Mutual nearest neighbours over the real rows/columns of the plan.
@@ -710,6 +805,40 @@ mod tests {
                 > 10
         );
         assert_matches_reference(&asg, &want, "sharp");
+    }
+
+    /// A plan run to t1 and then on to t2 is bit for bit a plan run to t2 at once, in both
+    /// forms, across the fallback to the log domain and across a stop at the tolerance.
+    #[test]
+    fn a_plan_run_in_two_parts_is_the_plan_run_at_once() {
+        let (m, n, dim) = (130, 75, 32);
+        let smooth = (features(m, dim, 8.0, 3), features(n, dim, 8.0, 4));
+        let (sm, sn) = (70, 90);
+        let sharp = sharp(sm, sn, 16, 2);
+        let cases = [
+            (&smooth, m, n, dim, SinkhornKind::Scaling, 0.0),
+            (&smooth, m, n, dim, SinkhornKind::LogDomain, 0.0),
+            (&smooth, m, n, dim, SinkhornKind::Scaling, 1e-3),
+            (&smooth, m, n, dim, SinkhornKind::LogDomain, 1e-3),
+            (&sharp, sm, sn, 16, SinkhornKind::Scaling, 0.0),
+        ];
+        for (c, ((f0, f1), m, n, dim, kind, tol)) in cases.into_iter().enumerate() {
+            let mt = matcher(dim, 0.5);
+            let once = run(&mt, f0, f1, m, n, 60, tol, kind);
+            for t1 in [1, 5, 20, 59, 60] {
+                let mut bufs = SinkBufs::default();
+                let mut plan = mt.prepare(f0, m, f1, n, kind, &mut bufs);
+                mt.run(&mut plan, t1, tol, &mut bufs, &Never).unwrap();
+                let first = mt.assignment(&plan, 0.0, &mut bufs);
+                assert!(first.iterations <= t1, "case {c}");
+                mt.run(&mut plan, 60, tol, &mut bufs, &Never).unwrap();
+                let twice = mt.assignment(&plan, 0.0, &mut bufs);
+                assert_eq!(twice, once, "case {c}, first part {t1}");
+            }
+            if tol > 0.0 {
+                assert!(once.iterations < 60, "case {c} stops at the tolerance");
+            }
+        }
     }
 
     #[test]

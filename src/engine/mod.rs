@@ -27,7 +27,8 @@ pub(crate) mod simd;
 pub(crate) mod weights;
 
 pub use config::{
-    exit_layers, num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO, EXIT_POINT_CONFIDENCE,
+    exit_layers, num_samples, MatchOptions, ModelConfig, DEFAULT_RATIO, EXIT_CHECK_ITERATIONS,
+    EXIT_POINT_CONFIDENCE,
 };
 pub use error::{EngineError, WeightsError};
 pub use interrupt::{Interrupt, Never};
@@ -352,44 +353,48 @@ impl Model {
         f
     }
 
-    /// The optimal matching of the final features `f` (rows of D), over the `active` points of
-    /// each image when pruning left some out (their assignment scattered back to all points).
+    /// Start the optimal matching of the features `f` (rows of D), over the `active` points of
+    /// each image when pruning left some out: their rows gathered, projected, scored.
     #[allow(clippy::too_many_arguments)]
-    fn match_points(
+    fn prepare_points(
         &self,
         f: [&[f32]; 2],
         n: [usize; 2],
         active: Option<[&[u32]; 2]>,
         compact: &mut [Vec<f32>; 2],
         sink: &mut SinkBufs,
-        opts: &MatchOptions,
         sinkhorn: SinkhornKind,
-        stop: &dyn Interrupt,
-    ) -> Result<matching::Assignment, EngineError> {
-        let dim = self.cfg.descriptor_dim;
-        let run = |f0: &[f32], m: usize, f1: &[f32], n: usize, sink: &mut SinkBufs| {
-            self.matcher.forward(
-                f0,
-                m,
-                f1,
-                n,
-                opts.sinkhorn_iters,
-                opts.sinkhorn_tol,
-                opts.threshold,
-                sinkhorn,
-                sink,
-                stop,
-            )
-        };
+    ) -> matching::Plan {
         let Some([a0, a1]) = active else {
-            return run(f[0], n[0], f[1], n[1], sink);
+            return self.matcher.prepare(f[0], n[0], f[1], n[1], sinkhorn, sink);
         };
+        let dim = self.cfg.descriptor_dim;
         let [c0, c1] = compact;
         let (c0, c1) = (grow(c0, a0.len() * dim), grow(c1, a1.len() * dim));
         mkaca::gather_rows(f[0], dim, a0, c0);
         mkaca::gather_rows(f[1], dim, a1, c1);
-        let local = run(c0, a0.len(), c1, a1.len(), sink)?;
-        Ok(matching::scatter(local, [a0, a1], n))
+        self.matcher
+            .prepare(c0, a0.len(), c1, a1.len(), sinkhorn, sink)
+    }
+
+    /// Finish a matching started by [`Model::prepare_points`]: Sinkhorn on to the request's
+    /// iterations, the matches, scattered back to all `n` points of each image when pruned.
+    fn finish_points(
+        &self,
+        plan: &mut matching::Plan,
+        n: [usize; 2],
+        active: Option<[&[u32]; 2]>,
+        sink: &mut SinkBufs,
+        opts: &MatchOptions,
+        stop: &dyn Interrupt,
+    ) -> Result<matching::Assignment, EngineError> {
+        self.matcher
+            .run(plan, opts.sinkhorn_iters, opts.sinkhorn_tol, sink, stop)?;
+        let local = self.matcher.assignment(plan, opts.threshold, sink);
+        Ok(match active {
+            None => local,
+            Some(a) => matching::scatter(local, a, n),
+        })
     }
 
     /// Run the model on one pair. Validates inputs first; never panics on bad input.
@@ -572,25 +577,41 @@ impl Model {
                 out.times.mkaca += mkaca_start.elapsed();
                 out.layers_run = l + 1;
                 if opts.exit_confidence > 0.0 && exit_layers(self.bcas.len()).contains(&l) {
+                    // The check: the first EXIT_CHECK_ITERATIONS Sinkhorn iterations of this
+                    // layer's matching; when confident enough, the same Sinkhorn goes on.
                     check()?;
                     let start = Instant::now();
                     let active = pruned.then_some([&ws.active[0][..], &ws.active[1][..]]);
-                    let asg = self.match_points(
+                    let mut plan = self.prepare_points(
                         [&*f0, &*f1],
                         [m, n],
                         active,
                         &mut ws.active_features,
                         &mut ws.sink,
-                        opts,
                         sinkhorn,
-                        stop,
-                    )?;
-                    out.times.matching += start.elapsed();
+                    );
+                    let iters = opts.sinkhorn_iters.min(EXIT_CHECK_ITERATIONS);
+                    self.matcher
+                        .run(&mut plan, iters, opts.sinkhorn_tol, &mut ws.sink, stop)?;
+                    let confident = self
+                        .matcher
+                        .assignment(&plan, opts.threshold, &mut ws.sink)
+                        .confident;
                     let points = active.map_or(m + n, |[a0, a1]| a0.len() + a1.len());
-                    if asg.confident as f64 >= opts.exit_confidence as f64 * points as f64 {
+                    if confident as f64 >= opts.exit_confidence as f64 * points as f64 {
+                        let asg = self.finish_points(
+                            &mut plan,
+                            [m, n],
+                            active,
+                            &mut ws.sink,
+                            opts,
+                            stop,
+                        )?;
+                        out.times.matching += start.elapsed();
                         exited = Some(asg);
                         break;
                     }
+                    out.times.matching += start.elapsed();
                 }
             }
         }
@@ -602,16 +623,16 @@ impl Model {
             Some(asg) => asg,
             None => {
                 let active = pruned.then_some([&ws.active[0][..], &ws.active[1][..]]);
-                let asg = self.match_points(
+                let mut plan = self.prepare_points(
                     [&*f0, &*f1],
                     [m, n],
                     active,
                     &mut ws.active_features,
                     &mut ws.sink,
-                    opts,
                     sinkhorn,
-                    stop,
-                )?;
+                );
+                let asg =
+                    self.finish_points(&mut plan, [m, n], active, &mut ws.sink, opts, stop)?;
                 out.times.matching += matching_start.elapsed();
                 asg
             }
