@@ -105,9 +105,9 @@ def main() -> None:
                     "those rows out")
     ap.add_argument("--prune", type=float, nargs="*", default=[],
                     help="also run MaKeGNN with these pruning thresholds (options.prune_threshold)")
-    ap.add_argument("--exit", type=float, nargs="*", default=[],
-                    help="also run MaKeGNN with these early-exit shares (options.exit_confidence), "
-                    "each with the first --prune threshold too if there is one")
+    ap.add_argument("--exit", nargs="*", default=[],
+                    help="also run MaKeGNN with these early-exit shares (options.exit_confidence); "
+                    "SHARE/THRESHOLD prunes at THRESHOLD too, e.g. 0.3 0.3/0.1")
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "benchmarks.md"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -127,9 +127,10 @@ def main() -> None:
         detectors[", budget filled"] = args.fill_threshold
     ours = {OURS: {}, **{f"RootSIFT + MaKeGNN, pruning {t:g} (this service)": {"prune_threshold": t}
                          for t in args.prune}}
-    for a in args.exit:
-        both = {"exit_confidence": a, **({"prune_threshold": args.prune[0]} if args.prune else {})}
-        name = f"exit {a:g}" + (f" + pruning {args.prune[0]:g}" if args.prune else "")
+    for spec in args.exit:
+        a, _, t = spec.partition("/")
+        both = {"exit_confidence": float(a), **({"prune_threshold": float(t)} if t else {})}
+        name = f"exit {float(a):g}" + (f" + pruning {float(t):g}" if t else "")
         ours[f"RootSIFT + MaKeGNN, {name} (this service)"] = both
     for n in args.sizes:
         aliked = {suffix: ALIKED(max_num_keypoints=n, **({} if thr is None else
@@ -192,7 +193,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
     L = [BEGIN, "## Against ALIKED + LightGlue", ""]
     prune = f" --prune {' '.join(f'{t:g}' for t in args.prune)}" if args.prune else ""
-    prune += f" --exit {' '.join(f'{t:g}' for t in args.exit)}" if args.exit else ""
+    prune += f" --exit {' '.join(args.exit)}" if args.exit else ""
     L.append(f"Written by `python benches/lightglue.py --server ... --sizes {' '.join(map(str, args.sizes))} "
              f"--tum-pairs {args.tum_pairs} --fill-threshold {args.fill_threshold:g}{prune}` on {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC} "
              f"(commit `{commit}`), {cpu}, {os.cpu_count()} cores, nothing else running. Pairs: Oxford graffiti 1-3 "
