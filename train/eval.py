@@ -226,7 +226,8 @@ def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
         errs[key] = cerr
     return {"matches": len(i), "precision": float(correct.mean()) if len(i) else 0.0,
             "recall": recall, "ms": float(correct.sum()) / max(1, len(k0)),
-            "correct": int(correct.sum()), "wrong_bands": wrong_bands, **errs}
+            "correct": int(correct.sum()), "wrong_bands": wrong_bands, "n_gt": n_gt,
+            "found": np.nonzero((m0 == gt0) & (gt0 >= 0))[0], **errs}
 
 
 def to_norm(p, K):
@@ -359,6 +360,35 @@ def error_bands(res) -> str:
                                     for t in (1, 3)) for key, _, _, _ in ESTIMATORS)
         lines.append(f"| {s} | {m} | {np.mean([x['correct'] for x in rows]):.1f} | "
                      + " | ".join(f"{v:.1f}" for v in w) + f" | {est} |")
+    return "\n".join(lines)
+
+
+def hard_pairs(res, baseline: str = "mutual NN") -> str:
+    """Homography sets: precision and recall by quartile of the pair's ground-truth
+    correspondences (the hard quarter first), precision pooled over all matches, and of the GT
+    correspondences each method finds, how many ``baseline`` finds too and how many it misses
+    (what the method adds to the descriptors' own matches)."""
+    lines = ["| set | method | precision by GT quartile (fewest first) | recall by GT quartile | "
+             f"precision pooled | found / pair | of them {baseline}'s too | found that "
+             f"{baseline} misses | {baseline}'s that it misses |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for (s, m), r in res.items():
+        if r["kind"] != "H" or (s, baseline) not in res:
+            continue
+        rows, base = r["rows"], res[(s, baseline)]["rows"]
+        gt = np.array([x["n_gt"] for x in rows])
+        q = np.digitize(gt, np.quantile(gt, [0.25, 0.5, 0.75]))
+        prec = np.array([x["precision"] for x in rows])
+        rec = np.array([x["recall"] for x in rows])
+        both = [len(np.intersect1d(x["found"], b["found"])) for x, b in zip(rows, base)]
+        found = np.mean([len(x["found"]) for x in rows])
+        pooled = sum(x["correct"] for x in rows) / max(1, sum(x["matches"] for x in rows))
+        lines.append(
+            f"| {s} | {m} | " + " / ".join(f"{100 * prec[q == b].mean():.1f}" for b in range(4))
+            + " | " + " / ".join(f"{100 * rec[q == b].mean():.1f}" for b in range(4))
+            + f" | {100 * pooled:.1f} | {found:.1f} | {np.mean(both):.1f} | "
+            f"{found - np.mean(both):.1f} | "
+            f"{np.mean([len(b['found']) for b in base]) - np.mean(both):.1f} |")
     return "\n".join(lines)
 
 
@@ -520,6 +550,11 @@ def main() -> None:
     if swept:
         table += ("\n\nThe models at other match thresholds (same forward pass; the table above "
                   f"is at {args.threshold:g}):\n\n" + summarise(swept))
+    hard = hard_pairs({**res, **swept})
+    if hard.count("\n") > 1:
+        table += ("\n\nBy pair difficulty, and against the descriptors' mutual nearest neighbours "
+                  "(homography sets; correspondences by ground-truth index; quartiles of the "
+                  "number of GT correspondences per pair):\n\n" + hard)
     bands = error_bands({**res, **swept})
     if bands.count("\n") > 1:
         table += ("\n\nCorrect and wrong matches per pair, the wrong ones by reprojection error, "
