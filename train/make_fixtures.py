@@ -98,13 +98,17 @@ CASES = [
     ("prune", 200, 150, {"prune": 0.47}, {}),
     ("prune_k", 120, 90, {"prune": 0.5, "k": 20, "threshold": 0.05}, {}),
     # Early exit (docs/model.md "Early exit"): the tiny models check after their first layer,
-    # where the sharp one has about a third of its points confident: it exits at 0.3 and runs on
-    # at 0.95 (the plain tiny model runs on in all three).
+    # where the sharp one has about 55% of its points confident after the check's 20 Sinkhorn
+    # iterations (and about a third after 100): it exits at 0.3 and runs on at 0.95 (the plain
+    # tiny model runs on in all of them). At 0.45 it exits on the check's iterations where a
+    # check on the full 100 would not ("exit_check", last so that the other cases keep their
+    # seeds).
     ("exit", 150, 120, {"exit_confidence": 0.3}, {}),
     ("exit_not", 150, 120, {"exit_confidence": 0.95}, {}),
     ("exit_prune", 150, 120, {"exit_confidence": 0.3, "prune": 0.4}, {}),
+    ("exit_check", 150, 120, {"exit_confidence": 0.45}, {}),
 ]
-PRUNE_CASES = {"prune", "prune_k", "exit", "exit_not", "exit_prune"}  # BCAS layers needed
+PRUNE_CASES = {"prune", "prune_k", "exit", "exit_not", "exit_prune", "exit_check"}  # BCAS layers needed
 PRUNE_MARGIN = 2e-5
 LARGE = {"large"}
 
@@ -181,7 +185,8 @@ MODELS = {
                               encoder_channels=[16, 32], encoder_scores=True), 6.0,
                        {c[0] for c in CASES} - PRUNE_CASES),
     "tiny_makegnn_sharp": (TINY, 45.0, {"basic", "unequal", "explicit_k", "duplicates",
-                                        "one_point", "ratio", "exit", "exit_not", "exit_prune"}),
+                                        "one_point", "ratio", "exit", "exit_not", "exit_prune",
+                                        "exit_check"}),
 }
 
 
