@@ -47,7 +47,7 @@ BEGIN, END = "<!-- lightglue:begin -->", "<!-- lightglue:end -->"
 # ALIKED's detection threshold for the rows whose keypoint count is the budget (like RootSIFT's).
 FILL_THRESHOLD = 1e-3
 OURS = "RootSIFT + MaKeGNN (this service)"
-NOTE = ("Read the keypoint columns with the times: OpenCV SIFT finds fewer than 2048 keypoints on the 640x480 TUM frames (the 2048 rows' mean is what it found), ALIKED at its default threshold fewer than either budget. LightGlue is far more precise (97-98% against 82-83%). Early exit checks after layers 3-5 on 20 Sinkhorn iterations and answers with the assignment the shipped weights were trained to give there; these real pairs seldom exit before layer 5, so exit alone saves about what its checks cost, while pruning at 0.1 takes a third of the points out of the later layers and the final Sinkhorn. Each row times every pair once; the adaptive-computation section below compares the variants over several passes.")
+NOTE = ("Read the keypoint columns with the times: OpenCV SIFT finds fewer than 2048 keypoints on the 640x480 TUM frames (the 2048 rows' mean is what it found), ALIKED at its default threshold fewer than either budget. LightGlue is far more precise (97-98% against 82-83%). Early exit checks after layers 3-5 on 20 Sinkhorn iterations and answers with the assignment the shipped weights were trained to give there; these real pairs seldom exit before layer 5, so exit alone saves about what its checks cost, while pruning at 0.1 takes points out of the later layers and the final Sinkhorn (up to a third by the last layer on the held-out warps). Each row times every pair once; the adaptive-computation section below compares the variants over several passes.")
 
 
 def dev_pairs(tum_pairs: int):

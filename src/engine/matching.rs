@@ -352,8 +352,8 @@ enum Outcome {
     Interrupted,
 }
 
-/// Scaling-form Sinkhorn, iterations `start..iters` (from `a`, `b` as iteration `start` left
-/// them; `start` = 0 initialises them).
+/// Scaling-form Sinkhorn, iterations `start..iters`, `start` < `iters` (from `a`, `b` as
+/// iteration `start` left them; `start` = 0 initialises them).
 #[allow(clippy::too_many_arguments)]
 fn sinkhorn_scaling(
     k: &[f32],
@@ -433,7 +433,7 @@ fn sinkhorn_scaling(
         }
     }
     Outcome::Ran {
-        to: iters.max(start),
+        to: iters,
         converged: false,
     }
 }
@@ -533,7 +533,7 @@ fn sinkhorn_log(
             return Ok((t + 1, true));
         }
     }
-    Ok((iters.max(start), false))
+    Ok((iters, false))
 }
 
 /// Mutual nearest neighbours over the real rows/columns of the plan.

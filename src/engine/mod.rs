@@ -599,19 +599,19 @@ impl Model {
                         .confident;
                     let points = active.map_or(m + n, |[a0, a1]| a0.len() + a1.len());
                     if confident as f64 >= opts.exit_confidence as f64 * points as f64 {
-                        let asg = self.finish_points(
+                        exited = Some(self.finish_points(
                             &mut plan,
                             [m, n],
                             active,
                             &mut ws.sink,
                             opts,
                             stop,
-                        )?;
-                        out.times.matching += start.elapsed();
-                        exited = Some(asg);
-                        break;
+                        )?);
                     }
                     out.times.matching += start.elapsed();
+                    if exited.is_some() {
+                        break;
+                    }
                 }
             }
         }
