@@ -14,7 +14,7 @@ use makegnn::engine::{
 };
 use makegnn::service::Backend;
 use server::*;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::AsyncWriteExt;
@@ -226,37 +226,53 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
         }));
     }
     // Meanwhile steady clients: every request either succeeds with the exact engine answer or
-    // is refused at once with RESOURCE_EXHAUSTED (never lost, never another code).
+    // is refused at once with RESOURCE_EXHAUSTED (never lost, never another code). Like real
+    // clients they back off a little after a refusal, and they keep sending until the storm is
+    // over and they have had an answer, so the test never passes on refusals alone.
+    let storm_over = Arc::new(AtomicBool::new(false));
     let mut steady = Vec::new();
     for cno in 0..3usize {
         let (uri, work) = (uri.clone(), Arc::clone(&work));
+        let storm_over = Arc::clone(&storm_over);
         steady.push(tokio::spawn(async move {
             let mut c = Client::connect(uri).await.expect("steady client connects");
-            let (mut ok, mut refused) = (0, 0);
-            for i in 0..12 {
+            let (mut ok, mut refused) = (0usize, 0usize);
+            let t0 = std::time::Instant::now();
+            let mut i = 0;
+            while i < 12 || ok == 0 || !storm_over.load(Ordering::SeqCst) {
+                assert!(
+                    t0.elapsed() < Duration::from_secs(20),
+                    "steady client {cno}: {ok} answered, {refused} refused in 20 s"
+                );
                 let k = &work[(cno * 5 + i) % work.len()];
                 match c.match_pair(k.request.clone()).await {
                     Ok(r) => {
                         assert_same(&k.name, &r, &k.expected);
                         ok += 1;
                     }
-                    Err(e) if e.code() == Code::ResourceExhausted => refused += 1,
+                    Err(e) if e.code() == Code::ResourceExhausted => {
+                        refused += 1;
+                        tokio::time::sleep(Duration::from_millis(3)).await;
+                    }
                     Err(e) => panic!("steady request {}: {e:?}", k.name),
                 }
+                i += 1;
             }
-            (ok, refused)
+            (ok, refused, i)
         }));
     }
     for h in storm {
         h.await.expect("storm task");
     }
-    let mut ok_total = 0;
+    storm_over.store(true, Ordering::SeqCst);
+    let (mut ok_total, mut sent_total) = (0, 0);
     for h in steady {
-        let (ok, refused) = h.await.expect("steady task");
-        assert_eq!(ok + refused, 12);
+        let (ok, refused, sent) = h.await.expect("steady task");
+        assert_eq!(ok + refused, sent);
+        assert!(ok > 0, "a steady client had no answer");
         ok_total += ok;
+        sent_total += sent;
     }
-    assert!(ok_total > 0, "no steady request got through");
     // Everything admitted was either computed or dropped because its client left; nothing is
     // stuck in the queue, in a worker's batch or in flight.
     wait_until("queue, batches and handlers drained", || {
@@ -267,7 +283,7 @@ async fn disconnect_and_garbage_storm_loses_no_accepted_request() {
     })
     .await;
     let s = t.server.stats();
-    eprintln!("storm: steady ok {ok_total} of 36; {s:?}");
+    eprintln!("storm: steady ok {ok_total} of {sent_total}; {s:?}");
     assert_eq!(
         s.admitted,
         s.computed + s.skipped_cancelled + s.skipped_deadline,
