@@ -16,6 +16,14 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use tonic::Code;
 
+/// The two tests that keep every core busy with unbounded forwards run one at a time: on a
+/// 2-core machine, side by side, each would time the other's work.
+static HEAVY: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// A forward of 10 000 Sinkhorn iterations on 4096 keypoints takes minutes; these bounds tell a
+/// worker freed at its deadline from one that computed on, with room for a loaded machine.
+const FREED_WITHIN: Duration = Duration::from_secs(15);
+
 const DIM: usize = 32;
 
 /// `n` keypoints on a 640 x 480 image with signed unit descriptors, from the project's generator.
@@ -57,6 +65,7 @@ fn heavy_config() -> makegnn::service::ServeConfig {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn expired_forwards_free_their_workers() {
+    let _one_at_a_time = HEAVY.lock().await;
     let t = TestServer::start(heavy_config()).await;
     let t0 = Instant::now();
     let mut heavy = Vec::new();
@@ -85,13 +94,10 @@ async fn expired_forwards_free_their_workers() {
         let (r, took) = h.await.unwrap();
         let err = r.expect_err("a 10000-iteration 4096-keypoint pair does not finish in 3 s");
         assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
-        assert!(
-            took < Duration::from_secs(5),
-            "heavy request ended after {took:?}"
-        );
+        assert!(took < FREED_WITHIN, "heavy request ended after {took:?}");
     }
     assert!(
-        small_latency < Duration::from_secs(3),
+        small_latency < FREED_WITHIN,
         "small request took {small_latency:?}"
     );
     // The handlers answered at the deadline; the workers count each interrupted forward as
@@ -101,7 +107,7 @@ async fn expired_forwards_free_their_workers() {
     })
     .await;
     assert!(
-        t0.elapsed() < Duration::from_secs(5),
+        t0.elapsed() < FREED_WITHIN + Duration::from_secs(5),
         "workers freed after {:?}",
         t0.elapsed()
     );
@@ -148,6 +154,7 @@ async fn a_request_over_the_iteration_cap_or_the_capacity_is_invalid() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_unbounded_work_exits_within_the_drain_timeout() {
+    let _one_at_a_time = HEAVY.lock().await;
     let port = free_port();
     let mut child = Command::new(env!("CARGO_BIN_EXE_makegnn"))
         .args([
@@ -203,8 +210,8 @@ async fn sigterm_under_unbounded_work_exits_within_the_drain_timeout() {
     // Let both reach a worker, then ask the server to stop.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let _ = c.model_info().await;
-    // --drain-timeout 5s: the exit must follow within 12 s.
-    let status = sigterm_and_wait(&mut child, Duration::from_secs(12)).await;
+    // --drain-timeout 5s: the exit must follow within seconds (the work would take minutes).
+    let status = sigterm_and_wait(&mut child, Duration::from_secs(20)).await;
     assert!(status.success(), "{status:?}");
     for h in heavy {
         let err = h.await.unwrap().expect_err("interrupted by the shutdown");

@@ -406,7 +406,10 @@ fn fuzz_for_a_while() {
     let mut ws = Workspace::default();
     let mut n = 0u64;
     let mut counts = [0u64; 3];
-    while t0.elapsed() < budget {
+    // At least MIN_INPUTS whatever the clock, so that a loaded machine still fuzzes enough
+    // inputs for some to reach the engine.
+    const MIN_INPUTS: u64 = 100;
+    while t0.elapsed() < budget || n < MIN_INPUTS {
         let seed = start_seed.wrapping_add(n);
         let bytes = input(seed);
         match run_saving(&mut ws, &bytes) {
@@ -423,7 +426,7 @@ fn fuzz_for_a_while() {
         counts[1],
         counts[2]
     );
-    assert!(n == 0 || counts[2] > 0, "no input reached the engine");
+    assert!(counts[2] > 0, "no input reached the engine");
 }
 
 /// Rewrites the seed corpus from the parity fixtures (run with MAKEGNN_WRITE_CORPUS=1).

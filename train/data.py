@@ -617,6 +617,31 @@ def ground_truth(k0: np.ndarray, k1: np.ndarray, H: np.ndarray, size1: tuple[int
     return gt0, gt1
 
 
+def relabel(pair: dict, unmatched_px: float) -> dict:
+    """A cached pair with its ignored points (-2: nearest reprojection between MATCH_PX and
+    UNMATCHED_PX, or a near one that is not mutual) re-cut at ``unmatched_px``: an ignored
+    point whose nearest reprojection error exceeds it becomes unmatched (-1). At
+    ``unmatched_px = MATCH_PX`` only the non-mutual near points stay ignored, and the matching
+    loss pushes the 3-5 px near misses, which evaluation counts as wrong, to the dustbin.
+    Matches are unchanged."""
+    if unmatched_px >= UNMATCHED_PX:
+        return pair
+    m = int(pair.get("nreal0", len(pair["kpts0"])))
+    n = int(pair.get("nreal1", len(pair["kpts1"])))
+    real0 = np.arange(len(pair["kpts0"])) < m
+    real1 = np.arange(len(pair["kpts1"])) < n
+    size = (WIDTH, HEIGHT)
+    g0, g1 = ground_truth(pair["kpts0"], pair["kpts1"], np.asarray(pair["H"], np.float64), size,
+                          size, real0, real1, unmatched_px=unmatched_px,
+                          desc0=np.asarray(pair["desc0"], np.float32),
+                          desc1=np.asarray(pair["desc1"], np.float32))
+    out = dict(pair)
+    for key, g in (("gt_matches0", g0), ("gt_matches1", g1)):
+        old = np.asarray(pair[key])
+        out[key] = np.where((old == -2) & (g == -1), -1, old).astype(old.dtype)
+    return out
+
+
 def features_padded(rng, gray, n, pad: bool):
     h, w = gray.shape
     k, d, r = extract(gray, n)

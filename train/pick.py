@@ -99,6 +99,9 @@ def main() -> None:
     ap.add_argument("--ratio", type=float, default=T.SERVICE_RATIO,
                     help="BCAS sampling ratio (default: the service's, 128/2000)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--unmatched-px", type=float, default=D.UNMATCHED_PX, metavar="U",
+                    help="GT labels as train.py --unmatched-px (3: the 3-5 px near misses count "
+                    "as wrong, as in evaluation)")
     ap.add_argument("--sweep", default="0.2", help="match thresholds to score at (one forward "
                     "pass per pair), e.g. 0.1,0.15,0.2,0.25,0.3,0.4; 0.2 is the service default")
     ap.add_argument("--dustbin", default=None, metavar="Z,Z,...",
@@ -118,8 +121,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.cache is None:
         args.cache = D.val_cache(args.n, args.val_seed, args.val_photos)
-    pairs = D.load_pairs(args.cache, args.val_seed, args.n, args.val_pairs,
-                         D.val_photos(args.val_photos))
+    pairs = [D.relabel(p, args.unmatched_px) for p in
+             D.load_pairs(args.cache, args.val_seed, args.n, args.val_pairs,
+                          D.val_photos(args.val_photos))]
     base = T.ratio_test_val(pairs)
     bp, br = base["val_ratio_precision"], base["val_ratio_recall"]
     print(f"{len(pairs)} validation pairs (seed {args.val_seed}, photos {args.val_photos}), "

@@ -138,10 +138,13 @@ def match_counts(pred0: torch.Tensor, gt0: torch.Tensor) -> tuple[int, int, int]
 def lr_at(args, step: int) -> float:
     if args.lr_schedule == "constant":
         return args.lr
-    # linear warm-up for warmup steps, then cosine from lr to lr * lr_min_ratio at --steps
+    # linear warm-up for warmup steps, then cosine from lr to lr * lr_min_ratio at --steps; a
+    # phase (--phase-start S) runs its own warm-up and cosine from global step S
+    step -= args.phase_start
+    steps = args.steps - args.phase_start
     if step < args.warmup:
         return args.lr * (step + 1) / args.warmup
-    t = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
+    t = min(1.0, (step - args.warmup) / max(1, steps - args.warmup))
     return args.lr * (args.lr_min_ratio + (1 - args.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
@@ -167,7 +170,7 @@ class Pool:
 
     def shards_at(self, step: int) -> int:
         a = self.args
-        return a.init_shards + int((step * a.accum) // (D.SHARD * a.reuse))
+        return a.init_shards + int((max(0, step - a.phase_start) * a.accum) // (D.SHARD * a.reuse))
 
     def start_generator(self) -> None:
         import multiprocessing as mp
@@ -200,7 +203,8 @@ class Pool:
     def get(self, i: int) -> dict:
         sh = self.shards[i // D.SHARD]
         j = i % D.SHARD
-        return real_part({k: sh[k][j] for k in D.ARRAY_KEYS})
+        pair = {k: sh[k][j] for k in D.ARRAY_KEYS}
+        return real_part(D.relabel(pair, self.args.unmatched_px))
 
     def __len__(self):
         return len(self.shards) * D.SHARD
@@ -538,6 +542,18 @@ def main() -> None:
                     "forward each, gradients accumulated: the effective batch)")
     add_recipe_args(ap)
     ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="cosine")
+    ap.add_argument("--unmatched-px", type=float, default=D.UNMATCHED_PX, metavar="U",
+                    help="GT labels of training and validation pairs: points whose nearest "
+                    "reprojection error exceeds U px are unmatched (the pairs are cut at 5 px; "
+                    "U = 3 leaves no ignored band, so the 3-5 px near misses that evaluation counts "
+                    "as wrong are trained to the dustbin and counted wrong in validation)")
+    ap.add_argument("--phase-start", type=int, default=0, metavar="S",
+                    help="a training phase from global step S (resuming a checkpoint of step S, "
+                    "for instance on another --cache or --n): the warm-up, the cosine to --steps "
+                    "and the pool's growth count from S")
+    ap.add_argument("--train-ratio", type=float, default=TRAIN_RATIO,
+                    help="BCAS sampling ratio in training (the default samples what the "
+                    "service's 128/2000 samples of twice the points; at --n 1024 use 0.064)")
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--lr-min-ratio", type=float, default=0.05)
     ap.add_argument("--sinkhorn-iters", type=int, default=100)
@@ -623,7 +639,8 @@ def main() -> None:
     pool = Pool(args, photos)
     val_cache = D.val_cache(args.val_n, args.val_seed, "unseen")
     val_photos = D.val_photos("unseen")
-    val_pairs = D.load_pairs(val_cache, args.val_seed, args.val_n, args.val_pairs, val_photos)
+    val_pairs = [D.relabel(p, args.unmatched_px) for p in
+                 D.load_pairs(val_cache, args.val_seed, args.val_n, args.val_pairs, val_photos)]
     if args.gen_process:
         pool.start_generator()
     best_path = os.path.join(args.out, "best.safetensors")
@@ -694,7 +711,7 @@ def main() -> None:
                 continue  # in training mode needs more than one point
             batch = to_batch([pair])
             with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-                out = model(batch, ratio=TRAIN_RATIO, sinkhorn_iters=args.sinkhorn_iters,
+                out = model(batch, ratio=args.train_ratio, sinkhorn_iters=args.sinkhorn_iters,
                             deep=deep)
                 loss, parts = compute_loss(out, batch)
             if torch.isfinite(loss):

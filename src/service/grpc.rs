@@ -59,13 +59,15 @@ impl<'a> InFlight<'a> {
 
 impl Drop for InFlight<'_> {
     fn drop(&mut self) {
+        // The count first: a worker woken by the poke may purge the job and a reader of the
+        // stats then sees the request neither queued nor in flight.
+        self.shared.metrics.in_flight_dec();
         if !self.answered {
             self.shared
                 .metrics
                 .on_answered(Code::Cancelled, self.start.elapsed());
             self.shared.queue.poke();
         }
-        self.shared.metrics.in_flight_dec();
     }
 }
 
