@@ -5,10 +5,13 @@ A match is correct under 3 px symmetric reprojection error (`eval.py`), while th
 (`data.ground_truth`) ignore a point whose nearest reprojection lies between 3 and 5 px. This
 script measures how many of the wrong matches are such 3-5 px near misses, whether the labels
 ignored both of their points, whether their keypoints differ from the correct ones in SIFT size
-(an input the network does not have: RootSIFT descriptors are scale-normalised and the keypoint
-encoder sees position and response only), and what precision would be without them.
+(an input the network does not have: RootSIFT descriptors are scale-normalised and MaKeGNN's
+keypoint encoder sees the position only), and what precision would be without them. The
+same count for NN + ratio test and mutual NN (`--method`) tells whether near misses are the
+model's own or a property of the features that every matcher inherits.
 
     python train/near_misses.py --weights weights/makegnn_rootsift.safetensors --pairs 100
+    python train/near_misses.py --method ratio --pairs 100
 """
 from __future__ import annotations
 
@@ -43,7 +46,9 @@ def label(g: int) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", required=True)
+    ap.add_argument("--method", choices=["model", "ratio", "mnn"], default="model",
+                    help="the model of --weights, NN + ratio test 0.8, or mutual NN")
+    ap.add_argument("--weights", help="the model's file (--method model)")
     ap.add_argument("--pairs", type=int, default=100, help="the first N of the 400 held-out warps")
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--ratio", type=float, default=128 / 2000)
@@ -51,15 +56,22 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model = E.load_any(args.weights)
-    match = E.model_matcher(model, args.ratio, args.threshold)
+    if args.method == "model":
+        if not args.weights:
+            ap.error("--method model needs --weights")
+        match = E.model_matcher(E.load_any(args.weights), args.ratio, args.threshold)
+        name = f"{args.weights}, threshold {args.threshold}"
+    else:
+        match = E.nn_matcher(0.8 if args.method == "ratio" else None, args.method == "mnn")
+        name = "NN + ratio test 0.8" if args.method == "ratio" else "mutual NN"
     pairs = E.holdout_set(400, args.n)[: args.pairs]
     photos = D.holdout_photos()
     per_pair, labels, sizes = [], {}, {b: [] for b in BANDS}
     for i, p in enumerate(pairs):
         k0, k1, H = p["f0"]["kpts"], p["f1"]["kpts"], p["H"]
         m0, s0 = match(p["f0"], p["f1"])
-        m0 = np.where(s0 > args.threshold, m0, -1)
+        if s0 is not None:
+            m0 = np.where(s0 > args.threshold, m0, -1)
         raw = D.make_pair(photos, i, 100, args.n, pad=False, clean=False)  # holdout_set's pair i
         q0, z0 = sift_sizes(raw["img0"], args.n)
         q1, z1 = sift_sizes(raw["img1"], args.n)
@@ -80,7 +92,7 @@ def main() -> None:
                 labels[key] = labels.get(key, 0) + 1
     a = np.array(per_pair, float)
     n = len(a)
-    print(f"{args.weights}, {n} held-out warps, {args.n} keypoints, threshold {args.threshold}\n")
+    print(f"{name}, {n} held-out warps, {args.n} keypoints\n")
     print("| | correct | wrong 3-5 px | 5-30 px | >= 30 px |")
     print("|---|---|---|---|---|")
     print("| matches / pair | " + " | ".join(f"{v:.1f}" for v in a[:, 1:].mean(0)) + " |\n")
