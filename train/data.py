@@ -754,12 +754,19 @@ def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None =
     return {k: z[k] for k in z.files}
 
 
-def load_pairs(cache: str, seed: int, n: int, count: int, photos: list[str]) -> list[dict]:
-    """The first ``count`` pairs of a shard cache (shards generated when missing), one dict each."""
+def shard_pairs(shard: dict, unmatched_px: float = UNMATCHED_PX) -> list[dict]:
+    """The pairs of a loaded shard, one dict each, their labels re-cut at ``unmatched_px``
+    (``relabel``)."""
+    return [relabel({k: shard[k][j] for k in ARRAY_KEYS}, unmatched_px) for j in range(SHARD)]
+
+
+def load_pairs(cache: str, seed: int, n: int, count: int, photos: list[str],
+               unmatched_px: float = UNMATCHED_PX) -> list[dict]:
+    """The first ``count`` pairs of a shard cache (shards generated when missing), one dict each,
+    labelled as ``shard_pairs`` does."""
     out: list[dict] = []
     for s in range((count + SHARD - 1) // SHARD):
-        sh = load_shard(cache, s, seed, n, photos)
-        out += [{k: sh[k][j] for k in ARRAY_KEYS} for j in range(SHARD)]
+        out += shard_pairs(load_shard(cache, s, seed, n, photos), unmatched_px)
     return out[:count]
 
 

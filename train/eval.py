@@ -192,19 +192,25 @@ def auc(errors, thresholds):
     return res
 
 
-def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
-    k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
+def match_errors(k0: np.ndarray, k1: np.ndarray, H: np.ndarray,
+                 m0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The matches of ``m0`` (-1: none) as indices (i, j) and their symmetric reprojection error
+    under H (px): max(|H k0_i - k1_j|, |H^-1 k1_j - k0_i|). A match is correct below MATCH_PX."""
     i = np.nonzero(m0 >= 0)[0]
     j = m0[i]
+    if not len(i):
+        return i, j, np.zeros(0)
     p0, p1 = k0[i].astype(np.float64), k1[j].astype(np.float64)
-    if len(i):
-        a, _ = D.warp_points(H, p0)
-        b, _ = D.warp_points(np.linalg.inv(H), p1)
-        err = np.maximum(np.linalg.norm(a - p1, axis=1), np.linalg.norm(b - p0, axis=1))
-        correct = err < D.MATCH_PX
-    else:
-        err = np.zeros(0)
-        correct = np.zeros(0, bool)
+    a, _ = D.warp_points(H, p0)
+    b, _ = D.warp_points(np.linalg.inv(H), p1)
+    return i, j, np.maximum(np.linalg.norm(a - p1, axis=1), np.linalg.norm(b - p0, axis=1))
+
+
+def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
+    k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
+    i, j, err = match_errors(k0, k1, H, m0)
+    p0, p1 = k0[i].astype(np.float64), k1[j].astype(np.float64)
+    correct = err < D.MATCH_PX
     wrong_bands = np.histogram(err[~correct], WRONG_BANDS)[0]
     gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
                             np.ones(len(k0), bool), np.ones(len(k1), bool))

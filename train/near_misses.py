@@ -78,11 +78,7 @@ def main() -> None:
         assert np.allclose(q0, k0) and np.allclose(q1, k1), "keypoints differ from holdout_set's"
         ones0, ones1 = np.ones(len(k0), bool), np.ones(len(k1), bool)
         gt0, gt1 = D.ground_truth(k0, k1, H, p["f1"]["size"], p["f0"]["size"], ones0, ones1)
-        ii = np.nonzero(m0 >= 0)[0]
-        jj = m0[ii]
-        a1, _ = D.warp_points(H, k0[ii].astype(np.float64))
-        b0, _ = D.warp_points(np.linalg.inv(H), k1[jj].astype(np.float64))
-        err = np.maximum(np.linalg.norm(a1 - k1[jj], axis=1), np.linalg.norm(b0 - k0[ii], axis=1))
+        ii, jj, err = E.match_errors(k0, k1, H, m0)
         band = np.digitize(err, [D.MATCH_PX, D.UNMATCHED_PX, 30.0])
         per_pair.append([int((gt0 >= 0).sum())] + [int((band == b).sum()) for b in range(4)])
         for a, b, e, z in zip(ii, jj, band, np.maximum(z0[ii], z1[jj])):

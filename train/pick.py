@@ -121,9 +121,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.cache is None:
         args.cache = D.val_cache(args.n, args.val_seed, args.val_photos)
-    pairs = [D.relabel(p, args.unmatched_px) for p in
-             D.load_pairs(args.cache, args.val_seed, args.n, args.val_pairs,
-                          D.val_photos(args.val_photos))]
+    pairs = D.load_pairs(args.cache, args.val_seed, args.n, args.val_pairs,
+                         D.val_photos(args.val_photos), args.unmatched_px)
     base = T.ratio_test_val(pairs)
     bp, br = base["val_ratio_precision"], base["val_ratio_recall"]
     print(f"{len(pairs)} validation pairs (seed {args.val_seed}, photos {args.val_photos}), "

@@ -23,6 +23,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import data as D  # noqa: E402
 import eval as E  # noqa: E402
+from model import normalize_keypoints  # noqa: E402
 
 
 def main() -> None:
@@ -50,12 +51,12 @@ def main() -> None:
         m0, s0 = match(p["f0"], p["f1"])
         keep = np.nonzero((m0 >= 0) & (s0 > args.threshold))[0]
         n1 = len(p["f1"]["kpts"])
-        w, h = p["f1"]["size"]
-        centre, scale = np.array([w / 2, h / 2], np.float32), 0.7 * max(w, h)
+        size1 = torch.tensor([p["f1"]["size"]], dtype=torch.float32)
 
         def enc(k):
             with torch.no_grad():
-                return model.kenc(torch.from_numpy((k - centre) / scale)[None])[0].numpy()
+                kn = normalize_keypoints(torch.from_numpy(k)[None], size1)
+                return model.kenc(kn)[0].numpy()
 
         e1 = enc(p["f1"]["kpts"])
         enc_norm += list(np.linalg.norm(e1, axis=1))

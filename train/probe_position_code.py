@@ -20,6 +20,7 @@ import math
 import os
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -30,7 +31,6 @@ import data as D  # noqa
 import eval as E  # noqa
 import model as M  # noqa
 import train as T  # noqa
-from diagnostics import real_part  # noqa
 
 
 class FourierKenc(nn.Module):
@@ -68,15 +68,18 @@ def main():
     model = E.load_any(args.weights)
     if args.fourier > 0:
         model.kenc = FourierKenc(model.kenc, args.fourier)
-    ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    ema = T.WeightEMA(model, 0.99)
     ck = os.path.join(args.out, "ema.pt")
     if not args.eval_only:
         M.SINKHORN_GRAD_ITERS = 10
         T.CLS_WEIGHT, T.CLS_REDUCE, T.DEEP_WEIGHT = 1.0, "mean", 1.0
         deep = tuple(M.exit_layers(len(model.bcas)))
-        photos = D.train_photos(photo_set="v4")
-        cache = D.train_cache(512, 0, "v4")
-        shards = [D.load_shard(cache, s, 0, 512, photos) for s in range(args.shards)]
+        # train.py's pool of the first --shards shards, real points, the 3-5 px band unmatched
+        pool = T.Pool(SimpleNamespace(init_shards=args.shards, phase_start=0, accum=8,
+                                      reuse=float("inf"), cache=D.train_cache(512, 0, "v4"),
+                                      seed=0, n=512, unmatched_px=3.0),
+                      D.train_photos(photo_set="v4"))
+        pool.ensure(0)
         new = [p for n, p in model.named_parameters() if n.startswith("kenc.lin.")]
         old = [p for n, p in model.named_parameters() if not n.startswith("kenc.lin.")]
         groups = [{"params": old, "lr": args.lr}]
@@ -85,7 +88,6 @@ def main():
         opt = torch.optim.Adam(groups)
         base_lr = [g["lr"] for g in opt.param_groups]
         rng = np.random.default_rng(0)
-        npairs = len(shards) * D.SHARD
         t0 = time.time()
         hist = []
         for step in range(args.steps):
@@ -95,10 +97,8 @@ def main():
             T.set_train_mode(model, True)
             opt.zero_grad(set_to_none=True)
             lm_acc, n = 0.0, 0
-            for i in rng.integers(0, npairs, 8):
-                sh = shards[i // D.SHARD]
-                pair = {k: sh[k][i % D.SHARD] for k in D.ARRAY_KEYS}
-                pair = real_part(D.relabel(pair, 3.0))
+            for i in rng.integers(0, len(pool), 8):
+                pair = pool.get(int(i))
                 if min(len(pair["kpts0"]), len(pair["kpts1"])) < T.MIN_POINTS:
                     continue
                 batch = T.to_batch([pair])
@@ -111,12 +111,7 @@ def main():
                     n += 1
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
-            with torch.no_grad():
-                for k, v in model.state_dict().items():
-                    if v.dtype.is_floating_point:
-                        ema[k].mul_(0.99).add_(v.detach(), alpha=0.01)
-                    else:
-                        ema[k].copy_(v)
+            ema.update(model)
             hist.append(lm_acc / max(1, n))
             if (step + 1) % 10 == 0:
                 wn = float(model.kenc.lin.weight.detach().norm()) if args.fourier else 0.0
@@ -124,9 +119,9 @@ def main():
                       f"fourier_w {wn:.4f} {(time.time() - t0) / (step + 1):.1f} s/step",
                       flush=True)
             if (step + 1) % 50 == 0:
-                torch.save(ema, ck)
-        torch.save(ema, ck)
-    model.load_state_dict(torch.load(ck))
+                torch.save(ema.state, ck)
+        torch.save(ema.state, ck)
+    model.load_state_dict({**model.state_dict(), **torch.load(ck)})
     model.eval()
     # the two scripts' own main(), with this model in place of the file of --weights
     E.load_any = lambda path: model

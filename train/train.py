@@ -162,7 +162,7 @@ class Pool:
 
     def __init__(self, args, photos):
         self.args, self.photos = args, photos
-        self.shards: list[dict] = []
+        self.shards: list[list[dict]] = []  # per shard its pairs, real points, labels re-cut
         self.gen_time = 0.0
         self.gen_pairs = 0
         self.wait_time = 0.0
@@ -194,17 +194,15 @@ class Pool:
                     time.sleep(0.2)
                 self.wait_time += time.time() - t
             existed = os.path.exists(D.shard_path(self.args.cache, s))
-            self.shards.append(D.load_shard(self.args.cache, s, self.args.seed, self.args.n,
-                                            self.photos))
+            shard = D.load_shard(self.args.cache, s, self.args.seed, self.args.n, self.photos)
+            self.shards.append([real_part(p)
+                                for p in D.shard_pairs(shard, self.args.unmatched_px)])
             if not existed:
                 self.gen_time += time.time() - t
                 self.gen_pairs += D.SHARD
 
     def get(self, i: int) -> dict:
-        sh = self.shards[i // D.SHARD]
-        j = i % D.SHARD
-        pair = {k: sh[k][j] for k in D.ARRAY_KEYS}
-        return real_part(D.relabel(pair, self.args.unmatched_px))
+        return self.shards[i // D.SHARD][i % D.SHARD]
 
     def __len__(self):
         return len(self.shards) * D.SHARD
@@ -639,8 +637,8 @@ def main() -> None:
     pool = Pool(args, photos)
     val_cache = D.val_cache(args.val_n, args.val_seed, "unseen")
     val_photos = D.val_photos("unseen")
-    val_pairs = [D.relabel(p, args.unmatched_px) for p in
-                 D.load_pairs(val_cache, args.val_seed, args.val_n, args.val_pairs, val_photos)]
+    val_pairs = D.load_pairs(val_cache, args.val_seed, args.val_n, args.val_pairs, val_photos,
+                             args.unmatched_px)
     if args.gen_process:
         pool.start_generator()
     best_path = os.path.join(args.out, "best.safetensors")
