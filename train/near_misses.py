@@ -12,6 +12,11 @@ model's own or a property of the features that every matcher inherits.
 
     python train/near_misses.py --weights weights/makegnn_rootsift.safetensors --pairs 100
     python train/near_misses.py --method ratio --pairs 100
+
+``--rescore`` also asks whether SIFT size could separate the near misses after the fact: a
+logistic regression of correctness on the model's score and both keypoints' sizes, fitted on the
+even pairs and applied to the odd ones and vice versa (cross-fitted), over the mutual matches
+above 0.2, compared with the score alone at the number of correct matches the threshold gives.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import data as D  # noqa: E402
 import eval as E  # noqa: E402
 
 BANDS = ["correct", "3-5 px", "5-30 px", ">= 30 px"]
+RESCORE_FLOOR = 0.2  # --rescore's candidates: the mutual matches above this score
 
 
 def sift_sizes(gray: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -54,12 +60,18 @@ def main() -> None:
     ap.add_argument("--ratio", type=float, default=128 / 2000)
     ap.add_argument("--threshold", type=float, default=0.8)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rescore", action="store_true",
+                    help="cross-fitted rescoring of the matches by score and SIFT sizes")
     args = ap.parse_args()
+    if args.rescore and args.method != "model":
+        ap.error("--rescore needs --method model")
     torch.set_num_threads(args.threads)
     if args.method == "model":
         if not args.weights:
             ap.error("--method model needs --weights")
-        match = E.model_matcher(E.load_any(args.weights), args.ratio, args.threshold)
+        # a threshold's matches are a lower one's with a higher score (model.extract_matches)
+        floor = min(args.threshold, RESCORE_FLOOR) if args.rescore else args.threshold
+        match = E.model_matcher(E.load_any(args.weights), args.ratio, floor)
         name = f"{args.weights}, threshold {args.threshold}"
     else:
         match = E.nn_matcher(0.8 if args.method == "ratio" else None, args.method == "mnn")
@@ -67,15 +79,19 @@ def main() -> None:
     pairs = E.holdout_set(400, args.n)[: args.pairs]
     photos = D.holdout_photos()
     per_pair, labels, sizes = [], {}, {b: [] for b in BANDS}
+    candidates = []  # --rescore: per pair (score, size0, size1, correct) of the matches above 0.2
     for i, p in enumerate(pairs):
         k0, k1, H = p["f0"]["kpts"], p["f1"]["kpts"], p["H"]
         m0, s0 = match(p["f0"], p["f1"])
-        if s0 is not None:
-            m0 = np.where(s0 > args.threshold, m0, -1)
         raw = D.make_pair(photos, i, 100, args.n, pad=False, clean=False)  # holdout_set's pair i
         q0, z0 = sift_sizes(raw["img0"], args.n)
         q1, z1 = sift_sizes(raw["img1"], args.n)
         assert np.allclose(q0, k0) and np.allclose(q1, k1), "keypoints differ from holdout_set's"
+        if args.rescore:
+            ci, cj, cerr = E.match_errors(k0, k1, H, m0)
+            candidates.append(np.stack([s0[ci], z0[ci], z1[cj], cerr < D.MATCH_PX], 1))
+        if s0 is not None:
+            m0 = np.where(s0 > args.threshold, m0, -1)
         ones0, ones1 = np.ones(len(k0), bool), np.ones(len(k1), bool)
         gt0, gt1 = D.ground_truth(k0, k1, H, p["f1"]["size"], p["f0"]["size"], ones0, ones1)
         ii, jj, err = E.match_errors(k0, k1, H, m0)
@@ -120,6 +136,47 @@ def main() -> None:
         s = a[bins == b]
         print(f"| quartile {b + 1} | {s[:, 0].mean():.0f} | {prec(s):.1f} | {prec(s, False):.1f} |")
     print(f"| all | {a[:, 0].mean():.0f} | {prec(a):.1f} | {prec(a, False):.1f} |")
+    if args.rescore:
+        rescore_report(candidates, args.threshold)
+
+
+
+def rescore_report(candidates: list[np.ndarray], threshold: float) -> None:
+    """Cross-fitted logistic rescoring (see the module doc), pooled precision at equal correct
+    matches."""
+    def features(c):
+        s = np.clip(c[:, 0], 1e-6, 1 - 1e-6)
+        return np.stack([np.log(s / (1 - s)), np.log(c[:, 1]), np.log(c[:, 2])], 1)
+
+    halves = [np.concatenate(candidates[h::2]).astype(np.float64) for h in (0, 1)]
+    rescored = []
+    for h in (0, 1):
+        fit, test = halves[1 - h], halves[h]
+        x, y = torch.tensor(features(fit)), torch.tensor(fit[:, 3])
+        mu, sd = x.mean(0), x.std(0)
+        w = torch.zeros(4, dtype=torch.float64, requires_grad=True)
+        opt = torch.optim.LBFGS([w], max_iter=200)
+
+        def closure():
+            opt.zero_grad()
+            z = ((x - mu) / sd) @ w[:3] + w[3]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(z, y)
+            loss.backward()
+            return loss
+        opt.step(closure)
+        with torch.no_grad():
+            xt = (torch.tensor(features(test)) - mu) / sd
+            rescored.append(np.stack([test[:, 0], (xt @ w[:3] + w[3]).numpy(), test[:, 3]], 1))
+    r = np.concatenate(rescored)
+    keep = r[:, 0] > threshold
+    correct = int(r[keep, 2].sum())
+    order = np.argsort(-r[:, 1], kind="stable")
+    cum = np.cumsum(r[order, 2])
+    top = int(np.searchsorted(cum, correct)) + 1  # the fewest rescored matches with as many correct
+    print(f"\nRescoring by score and SIFT sizes (cross-fitted halves, {len(r)} matches above "
+          f"{RESCORE_FLOOR}): at the {correct} correct matches of threshold {threshold}, pooled "
+          f"precision {100 * correct / keep.sum():.1f} by score, {100 * correct / top:.1f} "
+          "rescored")
 
 
 if __name__ == "__main__":
