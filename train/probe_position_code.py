@@ -2,18 +2,30 @@
 
 The shipped network's keypoint encoding barely changes for a 4 px move (`position_sensitivity.py`),
 so it cannot tell a 3-5 px near miss from a match by position. This probe fine-tunes a weights file
-with the 3-5 px band labelled unmatched (`--unmatched-px 3` in `train.py`), with (--fourier F) or
-without (--fourier 0, the control) a zero-initialised linear branch that adds
-W [sin, cos](2 pi 2^k p), k < F, per axis of the normalised position, to the keypoint encoding
-(with F = 7 the finest wavelength is about 7 px at 640x480). Both arms see the same pairs in the
-same order. It then runs `near_misses.py` (thresholds 0.7 and 0.8, 100 warps) and
-`position_sensitivity.py` (30 warps) on the weight average. Not part of the recipe: the engine has
-no such branch, and a probe's weights are not exportable.
+with the 3-5 px band labelled unmatched (`--unmatched-px 3` in `train.py`) with one of two
+position branches, or none (the control); every arm sees the same pairs in the same order.
+
+- `--fourier F`: an absolute code, a zero-initialised linear branch that adds
+  W [sin, cos](2 pi 2^k p), k < F, per axis of the normalised position, to the keypoint encoding
+  (with F = 7 the finest wavelength is about 7 px at 640x480).
+- `--relpos R`: a relative code in the ICA self-attention (rotary, as LightGlue has): each head's
+  logit gains (W_a x_i)^T Rot(p_j - p_i) (W_b x_j) / sqrt(d), R dims per head, R / 2 fixed
+  frequencies per head with random directions and wavelengths log-spaced from 8 to 512 px (at
+  640x480); W_a starts at zero, so the arm starts as the file it fine-tunes. A point can then
+  attend to its neighbours by where they lie relative to it, which an absolute code cannot give.
+
+It then runs `near_misses.py` (thresholds 0.7 and 0.8, 100 warps), `position_sensitivity.py` (30
+warps) and `pick.py`'s validation (`--val-pairs`, recall at the ratio test's precision) on the
+weight average. Not part of the recipe: the engine has neither branch, and a probe's weights are
+not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written every 50 steps;
+`--resume` continues from it.
 
     python train/data.py gen --out "$MAKEGNN_CACHE/pairs/n512_s0_p4_d2" --n 512 --photos v4 \
         --shards 0:80 --jobs 2
     python train/probe_position_code.py --fourier 7 --out RUNS/probe_f7 --steps 150
     python train/probe_position_code.py --fourier 0 --out RUNS/probe_f0 --steps 150
+    python train/probe_position_code.py --relpos 16 --out RUNS/probe_r16 --steps 600 \
+        --data-seed 1 --lr 8e-5 --cosine
 """
 import argparse
 import math
@@ -48,18 +60,107 @@ class FourierKenc(nn.Module):
         return self.base(x) + self.lin(phi)
 
 
+class RelPosSelfAttention(nn.Module):
+    """``base`` (an ``Attention``) plus the relative-position logit term of ``--relpos``; the
+    positions of the image being attended come from ``slot["p"]`` (B, n, 2), normalised."""
+
+    def __init__(self, base, dims, slot, rng):
+        super().__init__()
+        self.base, self.slot = base, slot
+        h, dim = base.heads, base.q.in_features
+        nf = dims // 2
+        self.a = nn.Linear(dim, h * dims)
+        self.b = nn.Linear(dim, h * dims)
+        nn.init.zeros_(self.a.weight)
+        nn.init.zeros_(self.a.bias)
+        # wavelengths 8 .. 512 px in normalised units (0.7 x 640 px = 1)
+        lam = np.geomspace(8.0, 512.0, nf) / (0.7 * 640)
+        ang = rng.uniform(0, 2 * np.pi, (h, nf))
+        om = (2 * np.pi / lam)[None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+        self.register_buffer("omega", torch.tensor(om, dtype=torch.float32))  # (h, nf, 2)
+
+    def rotated(self, lin, x, theta):
+        b, n, _ = x.shape
+        h, nf = self.omega.shape[:2]
+        z = lin(x).view(b, n, h, nf, 2).transpose(1, 2).float()  # (B, h, n, nf, 2)
+        c, s = theta.cos(), theta.sin()
+        return torch.stack([z[..., 0] * c - z[..., 1] * s, z[..., 0] * s + z[..., 1] * c],
+                           -1).flatten(-2)
+
+    def forward(self, x, y, w):
+        base = self.base
+        b, n, dim = x.shape
+        h = base.heads
+        d = dim // h
+        q = base.q(x).view(b, n, h, d).transpose(1, 2)
+        k = base.k(y).view(b, n, h, d).transpose(1, 2)
+        v = base.v(y)
+        if w is not None:
+            v = v * w.unsqueeze(-1)
+        v = v.view(b, n, h, d).transpose(1, 2)
+        theta = torch.einsum("bnc,hfc->bhnf", self.slot["p"].float(), self.omega)
+        qa = self.rotated(self.a, x, theta)
+        kb = self.rotated(self.b, y, theta)
+        logits = (torch.einsum("bhnd,bhmd->bhnm", q, k).float()
+                  + torch.einsum("bhnd,bhmd->bhnm", qa, kb)) / math.sqrt(d)
+        prob = torch.softmax(logits, dim=-1).to(v.dtype)
+        if base.record is not None and n > 1:
+            with torch.no_grad():
+                pf = prob.float()
+                ent = -(pf * torch.log(pf.clamp_min(1e-30))).sum(-1)
+                base.record.append(float(ent.mean() / math.log(n)))
+        out = torch.einsum("bhnm,bhmd->bhnd", prob, v)
+        return base.merge(out.transpose(1, 2).reshape(b, n, dim))
+
+
+def add_relpos(model, dims):
+    """Every ICA self-attention gains the ``--relpos`` term; the model records the normalised
+    positions of both images as each forward encodes them (image 0, then image 1)."""
+    slot = {"ps": []}
+    rng = np.random.default_rng(0)
+    encode, forward = model.encode, model.forward
+
+    def enc(p, desc, scores):
+        slot["ps"].append(p)
+        return encode(p, desc, scores)
+
+    def fwd_model(*a, **kw):
+        slot["ps"] = []
+        return forward(*a, **kw)
+
+    model.encode, model.forward = enc, fwd_model
+    for layer in model.ica:
+        layer.self_attn.attn = RelPosSelfAttention(layer.self_attn.attn, dims, slot, rng)
+
+        def fwd(f0, f1, layer=layer):
+            slot["p"] = slot["ps"][0]
+            s0 = layer.self_attn(f0, f0)
+            slot["p"] = slot["ps"][1]
+            s1 = layer.self_attn(f1, f1)
+            return layer.cross_attn(s0, s1), layer.cross_attn(s1, s0)
+
+        layer.forward = fwd
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     here = os.path.dirname(os.path.abspath(__file__))
     ap.add_argument("--weights",
                     default=os.path.join(here, "..", "weights", "makegnn_rootsift.safetensors"))
-    ap.add_argument("--fourier", type=int, default=7, help="frequencies per axis (0: control)")
+    ap.add_argument("--fourier", type=int, default=0, help="frequencies per axis (0: none)")
+    ap.add_argument("--relpos", type=int, default=0, help="rotary dims per head (0: none)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--lr", type=float, default=3e-5)
-    ap.add_argument("--lr-fourier", type=float, default=1e-3)
-    ap.add_argument("--shards", type=int, default=80, help="training shards of n512 seed 0, v4")
+    ap.add_argument("--lr-new", "--lr-fourier", type=float, default=1e-3,
+                    help="learning rate of the branch's weights")
+    ap.add_argument("--cosine", action="store_true",
+                    help="cosine to 5%% of both rates at --steps (default: constant)")
+    ap.add_argument("--shards", type=int, default=80, help="training shards of n512, v4")
+    ap.add_argument("--data-seed", type=int, default=0, help="seed of the training pairs")
+    ap.add_argument("--val-pairs", type=int, default=0, help="pick.py validation pairs (0: skip)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/probe.pt")
     ap.add_argument("--eval-only", action="store_true", help="evaluate OUT/ema.pt only")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -68,35 +169,53 @@ def main():
     model = E.load_any(args.weights)
     if args.fourier > 0:
         model.kenc = FourierKenc(model.kenc, args.fourier)
+    if args.relpos > 0:
+        add_relpos(model, args.relpos)
     ema = T.WeightEMA(model, 0.99)
     ck = os.path.join(args.out, "ema.pt")
+    state = os.path.join(args.out, "probe.pt")
+
+    def is_new(name):
+        return name.startswith("kenc.lin.") or ".attn.a." in name or ".attn.b." in name
+
     if not args.eval_only:
         M.SINKHORN_GRAD_ITERS = 10
         T.CLS_WEIGHT, T.CLS_REDUCE, T.DEEP_WEIGHT = 1.0, "mean", 1.0
         deep = tuple(M.exit_layers(len(model.bcas)))
         # train.py's pool of the first --shards shards, real points, the 3-5 px band unmatched
         pool = T.Pool(SimpleNamespace(init_shards=args.shards, phase_start=0, accum=8,
-                                      reuse=float("inf"), cache=D.train_cache(512, 0, "v4"),
-                                      seed=0, n=512, unmatched_px=3.0),
+                                      reuse=float("inf"),
+                                      cache=D.train_cache(512, args.data_seed, "v4"),
+                                      seed=args.data_seed, n=512, unmatched_px=3.0),
                       D.train_photos(photo_set="v4"))
         pool.ensure(0)
-        new = [p for n, p in model.named_parameters() if n.startswith("kenc.lin.")]
-        old = [p for n, p in model.named_parameters() if not n.startswith("kenc.lin.")]
+        new = [p for n, p in model.named_parameters() if is_new(n)]
+        old = [p for n, p in model.named_parameters() if not is_new(n)]
         groups = [{"params": old, "lr": args.lr}]
         if new:
-            groups.append({"params": new, "lr": args.lr_fourier})
+            groups.append({"params": new, "lr": args.lr_new})
         opt = torch.optim.Adam(groups)
         base_lr = [g["lr"] for g in opt.param_groups]
-        rng = np.random.default_rng(0)
+        start, hist = 0, []
+        if args.resume and os.path.exists(state):
+            st = torch.load(state, weights_only=False)
+            model.load_state_dict(st["model"])
+            opt.load_state_dict(st["opt"])
+            ema.state = st["ema"]
+            start, hist = st["step"], st["hist"]
+            print(f"resumed at step {start}", flush=True)
         t0 = time.time()
-        hist = []
-        for step in range(args.steps):
+        for step in range(start, args.steps):
             w = min(1.0, (step + 1) / 20)
+            if args.cosine:
+                w *= 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / args.steps))
             for g, b in zip(opt.param_groups, base_lr):
                 g["lr"] = b * w
             T.set_train_mode(model, True)
             opt.zero_grad(set_to_none=True)
             lm_acc, n = 0.0, 0
+            # the same pairs for every arm: the draw depends on the step only
+            rng = np.random.default_rng(step)
             for i in rng.integers(0, len(pool), 8):
                 pair = pool.get(int(i))
                 if min(len(pair["kpts0"]), len(pair["kpts1"])) < T.MIN_POINTS:
@@ -114,18 +233,20 @@ def main():
             ema.update(model)
             hist.append(lm_acc / max(1, n))
             if (step + 1) % 10 == 0:
-                wn = float(model.kenc.lin.weight.detach().norm()) if args.fourier else 0.0
+                wn = float(sum(p.detach().norm() ** 2 for p in new) ** 0.5) if new else 0.0
                 print(f"step {step + 1} loss_match {np.mean(hist[-10:]):.4f} "
-                      f"fourier_w {wn:.4f} {(time.time() - t0) / (step + 1):.1f} s/step",
+                      f"branch_w {wn:.4f} {(time.time() - t0) / (step + 1 - start):.1f} s/step",
                       flush=True)
-            if (step + 1) % 50 == 0:
+            if (step + 1) % 50 == 0 or step + 1 == args.steps:
                 torch.save(ema.state, ck)
-        torch.save(ema.state, ck)
+                torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                            "ema": ema.state, "step": step + 1, "hist": hist}, state)
     model.load_state_dict({**model.state_dict(), **torch.load(ck)})
     model.eval()
-    # the two scripts' own main(), with this model in place of the file of --weights
+    # the scripts' own main(), with this model in place of the file of --weights
     E.load_any = lambda path: model
     import near_misses
+    import pick
     import position_sensitivity
     for th in ("0.7", "0.8"):
         sys.argv = ["near_misses", "--weights", "probe", "--pairs", "100", "--threshold", th,
@@ -135,6 +256,10 @@ def main():
     sys.argv = ["position_sensitivity", "--weights", "probe", "--pairs", "30", "--threads",
                 str(args.threads), "--offsets", "2,4,8,16,32,64"]
     position_sensitivity.main()
+    if args.val_pairs:
+        pick.load_any = lambda path: model
+        sys.argv = ["pick", "--val-pairs", str(args.val_pairs), "--rp", "probe=probe"]
+        pick.main()
 
 
 if __name__ == "__main__":
