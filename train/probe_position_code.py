@@ -14,7 +14,8 @@ position branches, or none (the control); every arm sees the same pairs in the s
   640x480); W_a starts at zero, so the arm starts as the file it fine-tunes. A point can then
   attend to its neighbours by where they lie relative to it, which an absolute code cannot give.
 
-It then runs `near_misses.py` (thresholds 0.7 and 0.8, 100 warps), `position_sensitivity.py` (30
+It then prints the attention entropy per block kind (`diagnostics.py`, 16 validation pairs) and
+runs `near_misses.py` (thresholds 0.7 and 0.8, 100 warps), `position_sensitivity.py` (30
 warps) and `pick.py`'s validation (`--val-pairs`, recall at the ratio test's precision) on the
 weight average. Not part of the recipe: the engine has neither branch, and a probe's weights are
 not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written every 50 steps;
@@ -22,10 +23,14 @@ not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written ever
 
     python train/data.py gen --out "$MAKEGNN_CACHE/pairs/n512_s0_p4_d2" --n 512 --photos v4 \
         --shards 0:80 --jobs 2
-    python train/probe_position_code.py --fourier 7 --out RUNS/probe_f7 --steps 150
-    python train/probe_position_code.py --fourier 0 --out RUNS/probe_f0 --steps 150
-    python train/probe_position_code.py --relpos 16 --out RUNS/probe_r16 --steps 600 \
-        --data-seed 1 --lr 8e-5 --cosine
+    python train/probe_position_code.py --fourier 7 --out RUNS/probe_f7 --steps 150 --draw stream
+    python train/probe_position_code.py --out RUNS/probe_f0 --steps 150 --draw stream
+    # the relative code against its control, 500 steps on 1280 pairs of data seed 1
+    python train/data.py gen --out "$MAKEGNN_CACHE/pairs/n512_s1_p4_d2" --n 512 --seed 1 \
+        --photos v4 --shards 0:80 --jobs 2
+    ARGS="--steps 500 --data-seed 1 --lr 8e-5 --cosine --val-pairs 128"
+    python train/probe_position_code.py --relpos 16 --out RUNS/probe_r16 $ARGS
+    python train/probe_position_code.py --out RUNS/probe_ctrl $ARGS
 """
 import argparse
 import math
@@ -157,6 +162,8 @@ def main():
                     help="cosine to 5%% of both rates at --steps (default: constant)")
     ap.add_argument("--shards", type=int, default=80, help="training shards of n512, v4")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of the training pairs")
+    ap.add_argument("--draw", choices=["step", "stream"], default="step",
+                    help="pairs of a step: seeded by the step, or the next of one seed-0 stream")
     ap.add_argument("--val-pairs", type=int, default=0, help="pick.py validation pairs (0: skip)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=1)
@@ -204,6 +211,9 @@ def main():
             ema.state = st["ema"]
             start, hist = st["step"], st["hist"]
             print(f"resumed at step {start}", flush=True)
+        rng = np.random.default_rng(0)
+        for _ in range(start if args.draw == "stream" else 0):
+            rng.integers(0, len(pool), 8)
         t0 = time.time()
         for step in range(start, args.steps):
             w = min(1.0, (step + 1) / 20)
@@ -214,8 +224,9 @@ def main():
             T.set_train_mode(model, True)
             opt.zero_grad(set_to_none=True)
             lm_acc, n = 0.0, 0
-            # the same pairs for every arm: the draw depends on the step only
-            rng = np.random.default_rng(step)
+            # the same pairs for every arm, drawn per step or from one stream
+            if args.draw == "step":
+                rng = np.random.default_rng(step)
             for i in rng.integers(0, len(pool), 8):
                 pair = pool.get(int(i))
                 if min(len(pair["kpts0"]), len(pair["kpts1"])) < T.MIN_POINTS:
@@ -245,6 +256,13 @@ def main():
     model.eval()
     # the scripts' own main(), with this model in place of the file of --weights
     E.load_any = lambda path: model
+    import diagnostics
+    vp = D.load_pairs(D.val_cache(1024, 1_000_004, "unseen"), 1_000_004, 1024, 16,
+                      D.val_photos("unseen"))
+    ent = diagnostics.summarise_entropy(
+        diagnostics.forward_diagnostics(model, vp)["attention_entropy"])
+    print("attention entropy / log(keys), 16 validation pairs:",
+          " ".join(f"{k}={v:.4f}" for k, v in ent.items()), flush=True)
     import near_misses
     import pick
     import position_sensitivity
