@@ -9,10 +9,10 @@ mod common;
 mod server;
 
 #[allow(unused_imports)] // the server helpers reach them through the crate root
-use common::{fixture_dir, free_port, load_model, sigterm_and_wait, Cases};
+use common::{fixture_dir, load_model, sigterm_and_wait, spawn_on_port_0, Cases};
 use makegnn::client::{image_f32, proto, Client};
 use server::*;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 use tonic::Code;
 
@@ -155,37 +155,32 @@ async fn a_request_over_the_iteration_cap_or_the_capacity_is_invalid() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_unbounded_work_exits_within_the_drain_timeout() {
     let _one_at_a_time = HEAVY.lock().await;
-    let port = free_port();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_makegnn"))
-        .args([
-            "serve",
-            "--metrics-addr",
-            "off",
-            "--workers",
-            "2",
-            "--threads-per-worker",
-            "1",
-        ])
-        .args([
-            "--drain-timeout",
-            "5s",
-            "--max-sinkhorn-iterations",
-            "10000",
-        ])
-        .args([
-            "--max-queued-keypoints",
-            "1048576",
-            "--warmup-keypoints",
-            "32",
-            "--weights",
-        ])
-        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
-        .env("MAKEGNN_ADDR", format!("127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let uri = format!("http://127.0.0.1:{port}");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_makegnn"));
+    cmd.args([
+        "serve",
+        "--metrics-addr",
+        "off",
+        "--workers",
+        "2",
+        "--threads-per-worker",
+        "1",
+    ])
+    .args([
+        "--drain-timeout",
+        "5s",
+        "--max-sinkhorn-iterations",
+        "10000",
+    ])
+    .args([
+        "--max-queued-keypoints",
+        "1048576",
+        "--warmup-keypoints",
+        "32",
+        "--weights",
+    ])
+    .arg(fixture_dir().join("tiny_makegnn.safetensors"));
+    let (mut child, addr) = spawn_on_port_0(&mut cmd, Duration::from_secs(30));
+    let uri = format!("http://{addr}");
     let t0 = Instant::now();
     let mut c = loop {
         assert!(

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{fixture_dir, free_port, sigterm_and_wait};
+use common::{fixture_dir, sigterm_and_wait, spawn_on_port_0};
 use makegnn::client::{proto, Client};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -171,23 +171,18 @@ fn bad_security_flags_refuse_to_start() {
 
 #[tokio::test]
 async fn serve_answers_then_drains_on_sigterm() {
-    let port = free_port();
-    let mut child = Command::new(BIN)
-        .args([
-            "serve",
-            "--metrics-addr",
-            "off",
-            "--workers",
-            "1",
-            "--weights",
-        ])
-        .arg(fixture_dir().join("tiny_makegnn.safetensors"))
-        .env("MAKEGNN_ADDR", format!("127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let uri = format!("http://127.0.0.1:{port}");
+    let mut cmd = Command::new(BIN);
+    cmd.args([
+        "serve",
+        "--metrics-addr",
+        "off",
+        "--workers",
+        "1",
+        "--weights",
+    ])
+    .arg(fixture_dir().join("tiny_makegnn.safetensors"));
+    let (mut child, addr) = spawn_on_port_0(&mut cmd, Duration::from_secs(30));
+    let uri = format!("http://{addr}");
     let t0 = Instant::now();
     loop {
         assert!(

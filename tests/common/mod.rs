@@ -4,13 +4,41 @@
 use makegnn::engine::{ImageInput, MatchOptions, Model};
 use safetensors::tensor::{Dtype, SafeTensors};
 use std::path::PathBuf;
-use std::process::{Child, Command, ExitStatus};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-/// A free TCP port on 127.0.0.1 (bound, then released for the binary under test).
-pub fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    l.local_addr().unwrap().port()
+/// Spawn `cmd` (the binary's `serve`) on 127.0.0.1 port 0 and return it with the address it
+/// bound, read from its "listening" log line on stderr. A thread keeps draining stderr, so the
+/// server never blocks on a full pipe; past `limit` without that line the test fails.
+pub fn spawn_on_port_0(cmd: &mut Command, limit: Duration) -> (Child, std::net::SocketAddr) {
+    use std::io::{BufRead, BufReader};
+    let mut child = cmd
+        .env("MAKEGNN_ADDR", "127.0.0.1:0")
+        .env("MAKEGNN_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if line.contains(" listening ") {
+                let addr = line
+                    .split_whitespace()
+                    .find_map(|w| w.strip_prefix("addr="))
+                    .and_then(|a| a.parse::<std::net::SocketAddr>().ok());
+                let _ = tx.send(addr);
+            }
+        }
+    });
+    match rx.recv_timeout(limit) {
+        Ok(Some(addr)) => (child, addr),
+        other => {
+            let _ = child.kill();
+            panic!("no listening address within {limit:?}: {other:?}");
+        }
+    }
 }
 
 /// Send SIGTERM to `child` and wait for its exit; past `limit` it is killed and the test fails.
