@@ -105,7 +105,10 @@ class Attention(nn.Module):
         self.v = nn.Linear(dim, dim)
         self.merge = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, y: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, y: torch.Tensor, w: torch.Tensor | None,
+                bias: torch.Tensor | None = None) -> torch.Tensor:
+        """``bias`` (B, H, n, m), optional: added to the logits before the softmax (the network
+        has none; probe_position_code.py's relative position term uses it)."""
         b, n, dim = x.shape
         m = y.shape[1]
         h = self.heads
@@ -117,6 +120,8 @@ class Attention(nn.Module):
             v = v * w.unsqueeze(-1)
         v = v.view(b, m, h, d).transpose(1, 2)
         logits = torch.einsum("bhnd,bhmd->bhnm", q, k) / math.sqrt(d)
+        if bias is not None:
+            logits = logits + bias
         prob = torch.softmax(logits, dim=-1)
         if self.record is not None and m > 1:
             with torch.no_grad():

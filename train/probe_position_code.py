@@ -93,29 +93,11 @@ class RelPosSelfAttention(nn.Module):
                            -1).flatten(-2)
 
     def forward(self, x, y, w):
-        base = self.base
-        b, n, dim = x.shape
-        h = base.heads
-        d = dim // h
-        q = base.q(x).view(b, n, h, d).transpose(1, 2)
-        k = base.k(y).view(b, n, h, d).transpose(1, 2)
-        v = base.v(y)
-        if w is not None:
-            v = v * w.unsqueeze(-1)
-        v = v.view(b, n, h, d).transpose(1, 2)
+        d = x.shape[-1] // self.base.heads
         theta = torch.einsum("bnc,hfc->bhnf", self.slot["p"].float(), self.omega)
         qa = self.rotated(self.a, x, theta)
         kb = self.rotated(self.b, y, theta)
-        logits = (torch.einsum("bhnd,bhmd->bhnm", q, k).float()
-                  + torch.einsum("bhnd,bhmd->bhnm", qa, kb)) / math.sqrt(d)
-        prob = torch.softmax(logits, dim=-1).to(v.dtype)
-        if base.record is not None and n > 1:
-            with torch.no_grad():
-                pf = prob.float()
-                ent = -(pf * torch.log(pf.clamp_min(1e-30))).sum(-1)
-                base.record.append(float(ent.mean() / math.log(n)))
-        out = torch.einsum("bhnm,bhmd->bhnd", prob, v)
-        return base.merge(out.transpose(1, 2).reshape(b, n, dim))
+        return self.base(x, y, w, bias=torch.einsum("bhnd,bhmd->bhnm", qa, kb) / math.sqrt(d))
 
 
 def add_relpos(model, dims):
@@ -257,7 +239,8 @@ def main():
     # the scripts' own main(), with this model in place of the file of --weights
     E.load_any = lambda path: model
     import diagnostics
-    vp = D.load_pairs(D.val_cache(1024, 1_000_004, "unseen"), 1_000_004, 1024, 16,
+    val_seed = 1 + D.VAL_SEED_OFFSET  # train.py's and pick.py's validation pairs
+    vp = D.load_pairs(D.val_cache(1024, val_seed, "unseen"), val_seed, 1024, 16,
                       D.val_photos("unseen"))
     ent = diagnostics.summarise_entropy(
         diagnostics.forward_diagnostics(model, vp)["attention_entropy"])
