@@ -40,7 +40,7 @@ import data as D  # noqa: E402
 from diagnostics import forward_diagnostics, group_norms, group_of, real_part  # noqa: E402
 from diagnostics import summarise_entropy  # noqa: E402
 from eval import nn_match  # noqa: E402
-from export import save_model  # noqa: E402
+from export import load_model, save_model  # noqa: E402
 import model as model_module  # noqa: E402
 from model import DEFAULT_THRESHOLD, Config, MaKeGNN, exit_layers  # noqa: E402
 
@@ -500,13 +500,24 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--init", choices=["matching", "default"], default="matching",
                     help="matching: residual branches zero, final projection 14 x identity "
                          "(model.MaKeGNN.init_for_matching); default: PyTorch's init")
+    ap.add_argument("--init-weights", default=None, metavar="FILE",
+                    help="start from a weights file's tensors instead of --init (its architecture "
+                    "must be --config's, its BatchNorm statistics are kept frozen): the run "
+                    "continues at the file's train_steps, which is also where the warm-up, the "
+                    "cosine and the pool's growth start unless --phase-start says otherwise")
 
 
 def build_model(args, cfg: Config) -> MaKeGNN:
-    """The model as the recipe trains it: init, then the reparametrisations (folded on export)."""
+    """The model as the recipe trains it: init (or --init-weights), then the reparametrisations
+    (folded on export)."""
     torch.manual_seed(args.seed)
     model = MaKeGNN(cfg)
-    if args.init == "matching":
+    if args.init_weights:
+        src = load_model(args.init_weights)
+        if src.cfg != cfg:
+            sys.exit(f"{args.init_weights} is not the --config {args.config} architecture")
+        model.load_state_dict(src.state_dict())
+    elif args.init == "matching":
         model.init_for_matching(14.0, qk_gain=args.qk_gain, cross_identity=args.cross_identity,
                                 self_identity=args.self_identity)
     if args.proj_reparam:
@@ -514,6 +525,14 @@ def build_model(args, cfg: Config) -> MaKeGNN:
     if args.attn_temp > 0:
         add_attn_temperature(model, args.attn_temp)
     return model.to(DEVICE)
+
+
+def weights_steps(path: str) -> int:
+    """The optimizer steps a weights file records (its ``train_steps`` metadata, else 0)."""
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as f:
+        return int((f.metadata() or {}).get("train_steps", 0))
 
 
 def set_loss_weights(args) -> None:
@@ -545,10 +564,10 @@ def main() -> None:
                     "reprojection error exceeds U px are unmatched (the pairs are cut at 5 px; "
                     "U = 3 leaves no ignored band, so the 3-5 px near misses that evaluation counts "
                     "as wrong are trained to the dustbin and counted wrong in validation)")
-    ap.add_argument("--phase-start", type=int, default=0, metavar="S",
+    ap.add_argument("--phase-start", type=int, default=None, metavar="S",
                     help="a training phase from global step S (resuming a checkpoint of step S, "
                     "for instance on another --cache or --n): the warm-up, the cosine to --steps "
-                    "and the pool's growth count from S")
+                    "and the pool's growth count from S (default 0, or --init-weights' steps)")
     ap.add_argument("--train-ratio", type=float, default=TRAIN_RATIO,
                     help="BCAS sampling ratio in training (the default samples what the "
                     "service's 128/2000 samples of twice the points; at --n 1024 use 0.064)")
@@ -589,6 +608,9 @@ def main() -> None:
                     help="exponential moving average of the weights (0: none), validated beside "
                     "the raw weights: OUT/ema.safetensors, OUT/best_ema.safetensors")
     args = ap.parse_args()
+    start_step = weights_steps(args.init_weights) if args.init_weights else 0
+    if args.phase_start is None:
+        args.phase_start = start_step
     global DEVICE
     DEVICE = torch.device(args.device)
     set_loss_weights(args)
@@ -606,7 +628,7 @@ def main() -> None:
     init_state = {kk: v.detach().clone() for kk, v in plain_copy(model).state_dict().items()}
     opt = build_optimizer(model, args)
     rng = np.random.default_rng([args.seed, 987654321])
-    step, log, ck = 0, [], None
+    step, log, ck = start_step, [], None
     if args.resume and os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         assert Config(**ck["config"]) == cfg, "checkpoint config differs from --config"
@@ -674,9 +696,9 @@ def main() -> None:
 
     best = max([r.get("val_r_at_p", -1.0) for r in log], default=-1.0)
     best_ema = max([r.get("ema_val_r_at_p", -1.0) for r in log], default=-1.0)
-    bn_frozen = 0 <= args.freeze_bn_at <= step
-    if step == 0:
-        row = {"step": 0, **val(model, True), "time": time.time()}
+    bn_frozen = bool(args.init_weights) or 0 <= args.freeze_bn_at <= step
+    if not log:  # a fresh run: validate what it starts from
+        row = {"step": step, **val(model, True), "time": time.time()}
         log.append(row)
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
