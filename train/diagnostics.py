@@ -182,7 +182,7 @@ def main() -> None:
     ap.add_argument("weights")
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--pairs", type=int, default=16)
-    ap.add_argument("--val-seed", type=int, default=1_000_004)
+    ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET)
     ap.add_argument("--ratio", type=float, default=SERVICE_RATIO)
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args()

@@ -49,21 +49,22 @@ def save_model(model: MaKeGNN, path: str, f16: bool = False, name: str = "makegn
     save_file(tensors, path, metadata=meta)
 
 
+def file_metadata(path: str) -> dict[str, str]:
+    """A weights file's metadata (the safetensors header only; no tensors are read)."""
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as f:
+        return f.metadata() or {}
+
+
 def default_threshold(path: str) -> float:
     """The match threshold a weights file asks for (`match_threshold` metadata, calibrated on
     validation by train/pick.py), else DEFAULT_THRESHOLD; the Rust engine reads the same."""
-    from safetensors import safe_open
-
-    with safe_open(path, "pt") as f:
-        return float((f.metadata() or {}).get("match_threshold", DEFAULT_THRESHOLD))
+    return float(file_metadata(path).get("match_threshold", DEFAULT_THRESHOLD))
 
 
 def load_model(path: str) -> MaKeGNN:
-    from safetensors import safe_open
-
-    with safe_open(path, "pt") as f:
-        meta = f.metadata()
-    cfg = Config.from_metadata(meta)
+    cfg = Config.from_metadata(file_metadata(path))
     model = MaKeGNN(cfg)
     tensors = {k: v.float() for k, v in load_file(path).items()}
     missing, unexpected = model.load_state_dict(tensors, strict=False)

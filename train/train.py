@@ -40,7 +40,7 @@ import data as D  # noqa: E402
 from diagnostics import forward_diagnostics, group_norms, group_of, real_part  # noqa: E402
 from diagnostics import summarise_entropy  # noqa: E402
 from eval import nn_match  # noqa: E402
-from export import load_model, save_model  # noqa: E402
+from export import file_metadata, load_model, save_model  # noqa: E402
 import model as model_module  # noqa: E402
 from model import DEFAULT_THRESHOLD, Config, MaKeGNN, exit_layers  # noqa: E402
 
@@ -527,14 +527,6 @@ def build_model(args, cfg: Config) -> MaKeGNN:
     return model.to(DEVICE)
 
 
-def weights_steps(path: str) -> int:
-    """The optimizer steps a weights file records (its ``train_steps`` metadata, else 0)."""
-    from safetensors import safe_open
-
-    with safe_open(path, "pt") as f:
-        return int((f.metadata() or {}).get("train_steps", 0))
-
-
 def set_loss_weights(args) -> None:
     global CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT
     CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT = args.cls_weight, args.cls_reduce, args.deep_weight
@@ -583,7 +575,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and init/sampler seed")
     ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v4",
                     help="training photo set (data.py): v2-v4 add Debian photos")
-    ap.add_argument("--val-seed", type=int, default=1_000_004,
+    ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET,
                     help="data seed of the validation pairs (made from data.VAL_UNSEEN's "
                     "photos, never trained on, whatever the training set)")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
@@ -608,7 +600,10 @@ def main() -> None:
                     help="exponential moving average of the weights (0: none), validated beside "
                     "the raw weights: OUT/ema.safetensors, OUT/best_ema.safetensors")
     args = ap.parse_args()
-    start_step = weights_steps(args.init_weights) if args.init_weights else 0
+    # a run from a weights file goes on at the optimizer steps the file records
+    start_step = 0
+    if args.init_weights:
+        start_step = int(file_metadata(args.init_weights).get("train_steps", 0))
     if args.phase_start is None:
         args.phase_start = start_step
     global DEVICE
