@@ -156,9 +156,10 @@ def _generate(cache: str, start: int, end: int, seed: int, n: int, photos: list[
 
 
 class Pool:
-    """Growing pool of cached pairs: shards_at(step) shards are available at a step. With
-    ``--gen-process`` a second process writes the shards ahead of the steps (one core
-    generates while the other trains); otherwise the training process generates them when due."""
+    """Growing pool of cached pairs: shards_at(step) shards, from --first-shard on, are
+    available at a step. With ``--gen-process`` a second process writes the shards ahead of the
+    steps (one core generates while the other trains); otherwise the training process generates
+    them when due."""
 
     def __init__(self, args, photos):
         self.args, self.photos = args, photos
@@ -178,13 +179,14 @@ class Pool:
         a = self.args
         end = self.shards_at(a.steps) + 1
         ctx = mp.get_context("fork")
-        self.proc = ctx.Process(target=_generate, args=(a.cache, 0, end, a.seed, a.n, self.photos),
-                                daemon=True)
+        self.proc = ctx.Process(target=_generate,
+                                args=(a.cache, a.first_shard, a.first_shard + end, a.seed, a.n,
+                                      self.photos), daemon=True)
         self.proc.start()
 
     def ensure(self, step: int) -> None:
         while len(self.shards) < self.shards_at(step):
-            s = len(self.shards)
+            s = self.args.first_shard + len(self.shards)
             t = time.time()
             if self.proc is not None:
                 a = self.args
@@ -581,6 +583,9 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
                     "data.train_cache: PAIRS_DIR/n{n}_s{seed}_p{set}_d{DATA_VERSION})")
     ap.add_argument("--init-shards", type=int, default=4)
+    ap.add_argument("--first-shard", type=int, default=0, metavar="S",
+                    help="the pool's first shard: a later phase draws pairs from S on, none of "
+                    "an earlier phase's shards 0..S-1")
     ap.add_argument("--reuse", type=float, default=2.0, help="average uses of each pair")
     ap.add_argument("--gen-process", action=argparse.BooleanOptionalAction, default=True,
                     help="generate pairs in a second process, ahead of the steps")
