@@ -5,9 +5,10 @@ and on validation pairs of the unseen photos:
     $PY train/fit_gap.py --seed 2 --pairs 32 pool=104:140 fresh=610:618 val \\
         --weights shipped=weights/makegnn_rootsift.safetensors new=RUN/ema.safetensors
 
-A set is NAME=A:B (pairs spread evenly over shards A..B-1 of seed ``--seed``'s cache, at
-``--n`` keypoints) or ``val`` (the first pairs of ``train.py``'s validation cache, at
-``--val-n``). The loss is ``train.match_loss`` in f32 with 100 Sinkhorn iterations at training's
+It prints each file's mean loss per set with its standard error, then each file minus the first,
+paired over the same pairs. A set is NAME=A:B (pairs spread evenly over shards A..B-1 of seed
+``--seed``'s cache, at ``--n`` keypoints) or ``val`` (the first pairs of ``train.py``'s
+validation cache, at ``--val-n``). The loss is ``train.match_loss`` in f32 with 100 Sinkhorn iterations at training's
 BCAS sampling ratio, one pair at a time, labels cut at ``--unmatched-px`` as in training; a
 weights file is LABEL=PATH (safetensors or training checkpoint). A loss that falls on the pool
 and not on fresh pairs is a run fitting its pairs: it needs more of them, not more steps.
@@ -45,16 +46,23 @@ def shard_set(cache: str, seed: int, n: int, photos: list[str], first: int, end:
 
 
 @torch.no_grad()
-def mean_loss(model, pairs: list[dict]) -> float:
+def pair_losses(model, pairs: list[dict]) -> np.ndarray:
+    """The matching loss of each pair (NaN for a pair training would skip)."""
     model.eval()
     losses = []
     for pair in pairs:
         if min(len(pair["kpts0"]), len(pair["kpts1"])) < T.MIN_POINTS:
+            losses.append(float("nan"))
             continue
         b = T.to_batch([pair])
         out = model(b, ratio=T.TRAIN_RATIO, sinkhorn_iters=100)
         losses.append(float(T.match_loss(out["log_p"], b["gt_matches0"], b["gt_matches1"])))
-    return float(np.mean(losses))
+    return np.array(losses)
+
+
+def mean_se(x: np.ndarray) -> str:
+    x = x[np.isfinite(x)]
+    return f"{x.mean():.3f} +- {x.std(ddof=1) / np.sqrt(len(x)):.3f}"
 
 
 def main() -> None:
@@ -89,11 +97,21 @@ def main() -> None:
           f"unseen photos at n={args.val_n})")
     print("| weights | " + " | ".join(args.sets) + " |")
     print("|---|" + "---|" * len(names))
+    losses = {}
     for w in args.weights:
         label, path = w.split("=", 1)
         model = load_any(path)
-        print(f"| {label} | " + " | ".join(f"{mean_loss(model, sets[s]):.4f}" for s in names)
-              + " |", flush=True)
+        losses[label] = {s: pair_losses(model, sets[s]) for s in names}
+        print(f"| {label} | " + " | ".join(mean_se(losses[label][s]) for s in names) + " |",
+              flush=True)
+    first, *rest = losses
+    if rest:
+        print(f"\nminus {first}, paired over the same pairs (mean +- standard error):\n")
+        print("| weights | " + " | ".join(args.sets) + " |")
+        print("|---|" + "---|" * len(names))
+        for label in rest:
+            print(f"| {label} | " + " | ".join(
+                mean_se(losses[label][s] - losses[first][s]) for s in names) + " |")
 
 
 if __name__ == "__main__":
