@@ -148,7 +148,7 @@ def main() -> None:
             rc, t = T.recall_at_precision(sweep, bp)
             where = f"@ {t:g}" if t is not None else "(no threshold reaches it)"
             print(f"| {label}: recall at the ratio test's precision {where} | "
-                  f"{sweep[t]['val_precision'] if t is not None else 0:.3f} | {rc:.3f} | - | "
+                  f"{sweep[t]['val_precision'] if t is not None else 0:.3f} | {rc:.5f} | - | "
                   f"{sweep[t]['val_matches'] if t is not None else 0:.0f} | "
                   f"{'yes' if rc > br else 'no'} |", flush=True)
         if args.dustbin:
