@@ -8,9 +8,9 @@ and on validation pairs of the unseen photos:
 It prints each file's mean loss per set with its standard error, then each file minus the first,
 paired over the same pairs. A set is NAME=A:B (pairs spread evenly over shards A..B-1 of seed
 ``--seed``'s cache, at ``--n`` keypoints) or ``val`` (the first pairs of ``train.py``'s
-validation cache, at ``--val-n``). The loss is ``train.match_loss`` in f32 with 100 Sinkhorn iterations at training's
-BCAS sampling ratio, one pair at a time, labels cut at ``--unmatched-px`` as in training; a
-weights file is LABEL=PATH (safetensors or training checkpoint). A loss that falls on the pool
+validation cache, at ``--val-n``). The loss is ``train.match_loss`` in f32 with 100 Sinkhorn
+iterations at training's BCAS sampling ratio, one pair at a time, labels cut at
+``--unmatched-px`` as in training; a weights file is LABEL=PATH (safetensors or checkpoint). A loss that falls on the pool
 and not on fresh pairs is a run fitting its pairs: it needs more of them, not more steps.
 """
 
@@ -93,10 +93,10 @@ def main() -> None:
         sets[name] = shard_set(cache, args.seed, args.n, photos, a, b, args.pairs,
                                args.unmatched_px)
     names = list(sets)
+    header = "| weights | " + " | ".join(args.sets) + " |\n|---|" + "---|" * len(names)
     print(f"eval-mode matching loss, {args.pairs} pairs a set (seed {args.seed} shards; val: "
           f"unseen photos at n={args.val_n})")
-    print("| weights | " + " | ".join(args.sets) + " |")
-    print("|---|" + "---|" * len(names))
+    print(header)
     losses = {}
     for w in args.weights:
         label, path = w.split("=", 1)
@@ -107,8 +107,7 @@ def main() -> None:
     first, *rest = losses
     if rest:
         print(f"\nminus {first}, paired over the same pairs (mean +- standard error):\n")
-        print("| weights | " + " | ".join(args.sets) + " |")
-        print("|---|" + "---|" * len(names))
+        print(header)
         for label in rest:
             print(f"| {label} | " + " | ".join(
                 mean_se(losses[label][s] - losses[first][s]) for s in names) + " |")
