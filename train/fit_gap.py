@@ -10,8 +10,9 @@ paired over the same pairs. A set is NAME=A:B (pairs spread evenly over shards A
 ``--seed``'s cache, at ``--n`` keypoints) or ``val`` (the first pairs of ``train.py``'s
 validation cache, at ``--val-n``). The loss is ``train.match_loss`` in f32 with 100 Sinkhorn
 iterations at training's BCAS sampling ratio, one pair at a time, labels cut at
-``--unmatched-px`` as in training; a weights file is LABEL=PATH (safetensors or checkpoint). A loss that falls on the pool
-and not on fresh pairs is a run fitting its pairs: it needs more of them, not more steps.
+``--unmatched-px`` as in training; a weights file is LABEL=PATH (safetensors or checkpoint). A
+loss that falls on the pool and not on fresh pairs is a run fitting its pairs: it needs more of
+them, not more steps.
 """
 
 from __future__ import annotations
