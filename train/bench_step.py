@@ -5,11 +5,13 @@ compare their gradients with the f32, fully differentiated step, on the same pai
         --cache train/cache/pairs/n512_s0_p4_d2 --n 1024 --threads 2 --reps 5
 
 Variants: f32 or bf16 autocast (``--amp bf16``) x every Sinkhorn iteration differentiated or only
-the last T (``--sinkhorn-grad-iters T``). Rounds alternate the variants, so machine noise hits
-them alike; the table gives each one's median s/step over the rounds, its ratio to the f32 full
-step's median, the loss, and the cosine between its parameter gradient and the f32 full one's
-(mean over the rounds; each round uses another batch of ``--batch`` pairs of the cache). The
-learning rate is 0, so the weights stay as loaded and every round compares like with like.
+the last T (``--sinkhorn-grad-iters T``), the undifferentiated ones in the scaling form
+(``--sinkhorn-free scaling``, train.py's default) and, for bf16, also in the log domain.
+Rounds alternate the variants, so machine noise hits them alike; the table gives each one's
+median s/step over the rounds, its ratio to the f32 full step's median, the loss, and the cosine
+between its parameter gradient and the f32 full one's (mean over the rounds; each round uses
+another batch of ``--batch`` pairs of the cache). The learning rate is 0, so the weights stay
+as loaded and every round compares like with like.
 """
 
 from __future__ import annotations
@@ -52,8 +54,9 @@ def main() -> None:
             raise SystemExit(f"{args.cache} holds n = {int(sh['meta'][1])} pairs, not {args.n}")
         pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
     opt = torch.optim.Adam(model.parameters(), lr=0.0)
-    variants = [("f32", 0)] + [(amp, int(t)) for amp in ("f32", "bf16")
-                               for t in args.grad_iters.split(",")] + [("bf16", 0)]
+    variants = [("f32", 0, "log")] + [(amp, int(t), "scaling") for amp in ("f32", "bf16")
+                                      for t in args.grad_iters.split(",")]
+    variants += [("bf16", int(t), "log") for t in args.grad_iters.split(",")] + [("bf16", 0, "log")]
     variants = list(dict.fromkeys(variants))
     times: dict = {v: [] for v in variants}
     cos: dict = {v: [] for v in variants}
@@ -62,8 +65,8 @@ def main() -> None:
         batch = T.to_batch(pairs[r * args.batch:(r + 1) * args.batch])
         ref = None
         for v in variants:
-            amp, gi = v
-            M.SINKHORN_GRAD_ITERS = gi
+            amp, gi, free = v
+            M.SINKHORN_GRAD_ITERS, M.SINKHORN_FREE = gi, free
             t0 = time.perf_counter()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):
                 out = model(batch, k=k, sinkhorn_iters=100)
@@ -85,9 +88,9 @@ def main() -> None:
     print("| variant | median s/step | vs f32 full | loss (mean) | gradient cosine vs f32 full |")
     print("|---|---|---|---|---|")
     for v in variants:
-        amp, gi = v
+        amp, gi, free = v
         name = f"{amp}, Sinkhorn " + ("all 100 iterations differentiated" if gi == 0
-                                      else f"last {gi} differentiated")
+                                      else f"last {gi} differentiated, the others {free}")
         med = statistics.median(times[v])
         print(f"| {name} | {med:.2f} | {base / med:.2f}x | {statistics.mean(loss[v]):.4f} | "
               f"{statistics.mean(cos[v]):.4f} |")

@@ -311,6 +311,33 @@ class MKACALayer(nn.Module):
 # Differentiate only the last this many Sinkhorn iterations when training (0: all of them).
 # train.py --sinkhorn-grad-iters sets it; inference never has z.requires_grad.
 SINKHORN_GRAD_ITERS = 0
+# How the undifferentiated first iterations run (train.py --sinkhorn-free): "scaling", the same
+# iteration in the multiplicative form in f64 (two matrix-vector products an iteration instead of
+# two log-sum-exps; about 3x faster), or "log", the log domain in f32 as inference runs it.
+SINKHORN_FREE = "scaling"
+
+
+def sinkhorn_scaling(z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                     iters: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``iters`` iterations of log_sinkhorn's (u, v) update from v = 0, in the scaling form:
+    P = diag(a) K diag(b) with K = exp(z - row max), in f64 so that neither K nor the scalings
+    under- or overflow. Returns (u, v) in the log domain, in z's dtype."""
+    with torch.autocast(z.device.type, enabled=False):  # bmm would run in bf16 under autocast
+        return _sinkhorn_scaling(z, log_mu, log_nu, iters)
+
+
+def _sinkhorn_scaling(z, log_mu, log_nu, iters):
+    zd = z.double()
+    r = zd.amax(dim=2)
+    k = torch.exp(zd - r[:, :, None])
+    kt = k.transpose(1, 2).contiguous()
+    mu, nu = log_mu.double().exp(), log_nu.double().exp()
+    b = torch.ones_like(nu)
+    a = torch.ones_like(mu)
+    for _ in range(iters):
+        a = mu / torch.bmm(k, b[:, :, None])[..., 0]
+        b = nu / torch.bmm(kt, a[:, :, None])[..., 0]
+    return (a.log() - r).to(z.dtype), b.log().to(z.dtype)
 
 
 def log_sinkhorn(z: torch.Tensor, iters: int) -> torch.Tensor:
@@ -325,13 +352,17 @@ def log_sinkhorn(z: torch.Tensor, iters: int) -> torch.Tensor:
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     # Training only (SINKHORN_GRAD_ITERS): the first iterations run without autograd, the last
-    # ones are differentiated. The forward values are the same ops in the same order either way.
+    # ones are differentiated. With SINKHORN_FREE "log" the forward values are the same ops in
+    # the same order either way; "scaling" reaches the same iterates to float rounding.
     free = max(0, iters - SINKHORN_GRAD_ITERS) if SINKHORN_GRAD_ITERS and z.requires_grad else 0
     with torch.no_grad():
         zd = z.detach()
-        for _ in range(free):
-            u = log_mu - torch.logsumexp(zd + v[:, None, :], dim=2)
-            v = log_nu - torch.logsumexp(zd + u[:, :, None], dim=1)
+        if free and SINKHORN_FREE == "scaling":
+            u, v = sinkhorn_scaling(zd, log_mu, log_nu, free)
+        else:
+            for _ in range(free):
+                u = log_mu - torch.logsumexp(zd + v[:, None, :], dim=2)
+                v = log_nu - torch.logsumexp(zd + u[:, :, None], dim=1)
     for _ in range(iters - free):
         u = log_mu - torch.logsumexp(z + v[:, None, :], dim=2)
         v = log_nu - torch.logsumexp(z + u[:, :, None], dim=1)

@@ -529,6 +529,101 @@ def build_model(args, cfg: Config) -> MaKeGNN:
     return model.to(DEVICE)
 
 
+def pair_gradient(model, pair: dict, args, deep: tuple[int, ...]) -> dict | None:
+    """One training pair's forward and loss, its backward (loss / accum, added to .grad) when the
+    loss is finite, and its statistics; None for a nearly blank view (nothing to learn, and
+    BatchNorm in training mode needs more than one point)."""
+    if min(len(pair["kpts0"]), len(pair["kpts1"])) < MIN_POINTS:
+        return None
+    batch = to_batch([pair])
+    with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+        out = model(batch, ratio=args.train_ratio, sinkhorn_iters=args.sinkhorn_iters, deep=deep)
+        loss, parts = compute_loss(out, batch)
+    ok = bool(torch.isfinite(loss))
+    if ok:
+        (loss / args.accum).backward()
+    st = {"ok": ok, "loss": loss.item(), **parts, "correct": 0, "pred": 0, "gt": 0}
+    with torch.no_grad():
+        for pm, gm in [(out["matches0"], batch["gt_matches0"]),
+                       (out["matches1"], batch["gt_matches1"])]:
+            c, p, g = match_counts(pm, gm)
+            st["correct"] += c
+            st["pred"] += p
+            st["gt"] += g
+    return st
+
+
+class GradWorker:
+    """A second process (``--procs 2``) that computes the gradient of the second half of each
+    step's pairs on one core while the main process, on the other, computes the first half; the
+    halves are summed before clipping and the step. Two single-threaded forwards side by side make
+    about 1.4x the pairs per second of one forward on two threads (small matrices). The parameters
+    live in shared memory, updated in place by the optimizer, so the worker always computes with
+    the step's weights; its gradient comes back through a shared buffer."""
+
+    def __init__(self, model: torch.nn.Module, args, deep: tuple[int, ...]):
+        model.share_memory()
+        self.params = list(model.parameters())
+        self.buf = torch.zeros(sum(p.numel() for p in self.params)).share_memory_()
+        shared = ([p.detach() for p in self.params], [b.detach() for b in model.buffers()])
+        ctx = torch.multiprocessing.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=grad_worker_main,
+                                args=(shared, self.buf, child, args, deep), daemon=True)
+        self.proc.start()
+
+    def submit(self, pairs: list[dict]) -> None:
+        self.conn.send(pairs)
+
+    def collect(self) -> list[dict | None]:
+        """The worker's per-pair statistics; its gradient added to the main process's."""
+        stats, has = self.conn.recv()
+        off = 0
+        for p, h in zip(self.params, has):
+            g = self.buf[off:off + p.numel()].view_as(p)
+            off += p.numel()
+            if not h:
+                continue
+            if p.grad is None:
+                p.grad = g.clone()
+            else:
+                p.grad.add_(g)
+        return stats
+
+    def close(self) -> None:
+        self.conn.send(None)
+        self.proc.join(timeout=30)
+
+
+def grad_worker_main(shared, buf: torch.Tensor, conn, args, deep: tuple[int, ...]) -> None:
+    """GradWorker's process: the model built as the main process built it, on the main process's
+    shared parameters and (frozen) BatchNorm statistics; for each list of pairs received, their
+    summed gradient into ``buf`` (and which parameters have one), their statistics back."""
+    global DEVICE
+    DEVICE = torch.device(args.device)
+    torch.set_num_threads(1)
+    set_loss_weights(args)
+    model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
+    model_module.SINKHORN_FREE = args.sinkhorn_free
+    model = build_model(args, make_config(args.config))
+    params = list(model.parameters())
+    for mine, theirs in zip([*params, *model.buffers()], [*shared[0], *shared[1]], strict=True):
+        assert mine.shape == theirs.shape, "the worker's model differs from the main process's"
+        mine.data = theirs
+    set_train_mode(model, bn_frozen=True)
+    while (pairs := conn.recv()) is not None:
+        for p in params:
+            p.grad = None
+        stats = [pair_gradient(model, pair, args, deep) for pair in pairs]
+        has, off = [], 0
+        for p in params:
+            if p.grad is not None:
+                buf[off:off + p.numel()].copy_(p.grad.reshape(-1))
+            has.append(p.grad is not None)
+            off += p.numel()
+        conn.send((stats, has))
+
+
 def set_loss_weights(args) -> None:
     global CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT
     CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT = args.cls_weight, args.cls_reduce, args.deep_weight
@@ -571,6 +666,13 @@ def main() -> None:
     ap.add_argument("--sinkhorn-grad-iters", type=int, default=10, metavar="T",
                     help="differentiate only the last T Sinkhorn iterations (0: all); the forward "
                     "is unchanged, the gradient nearly so once Sinkhorn has converged")
+    ap.add_argument("--procs", type=int, choices=[1, 2], default=1,
+                    help="2: once BatchNorm is frozen, a second process computes half of each "
+                    "step's pairs, each process on one thread (validation still uses --threads)")
+    ap.add_argument("--sinkhorn-free", choices=["scaling", "log"], default="scaling",
+                    help="how the undifferentiated Sinkhorn iterations run: the scaling form in f64 "
+                    "(faster) or the log domain as inference runs it; the same iterates to float "
+                    "rounding")
     ap.add_argument("--amp", choices=["none", "bf16"], default="bf16",
                     help="bf16 autocast for the training forward (Sinkhorn stays f32); "
                     "validation, BatchNorm estimation and exports are f32")
@@ -616,6 +718,7 @@ def main() -> None:
     set_loss_weights(args)
     torch.set_num_threads(args.threads)
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
+    model_module.SINKHORN_FREE = args.sinkhorn_free
     if args.cache is None:
         args.cache = D.train_cache(args.n, args.seed, args.photos)
     os.makedirs(args.out, exist_ok=True)
@@ -672,7 +775,17 @@ def main() -> None:
         json.dump(baseline, f)
     print(" ".join(f"{kk}={v:.4f}" for kk, v in baseline.items()), flush=True)
 
+    worker = None  # GradWorker with --procs 2, started with the steps
+
     def val(m, diagnose: bool) -> dict:
+        torch.set_num_threads(args.threads)  # both cores, also while the worker waits
+        try:
+            return _val(m, diagnose)
+        finally:
+            if worker is not None:
+                torch.set_num_threads(1)
+
+    def _val(m, diagnose: bool) -> dict:
         row = validate_rp(m, val_pairs, SERVICE_RATIO, args.sinkhorn_iters,
                           baseline["val_ratio_precision"])
         if diagnose:  # learning diagnostics on the first 8 validation pairs
@@ -711,6 +824,9 @@ def main() -> None:
     t_window = time.time()
     train_time = 0.0
     while step < args.steps:
+        if args.procs == 2 and worker is None and bn_frozen:  # the statistics are shared frozen
+            worker = GradWorker(model, args, deep)
+            torch.set_num_threads(1)  # one core each while the two compute; validation takes both
         pool.ensure(step + 1)
         if step == args.freeze_bn_at and not bn_frozen:
             estimate_bn_stats(model, pool, args.bn_pairs, None, args.sinkhorn_iters)
@@ -724,31 +840,21 @@ def main() -> None:
         t0 = time.time()
         opt.zero_grad(set_to_none=True)
         ok = True
-        for i in rng.integers(0, len(pool), args.accum):
-            pair = pool.get(int(i))
-            if min(len(pair["kpts0"]), len(pair["kpts1"])) < MIN_POINTS:
-                acc["few_points"] += 1  # a nearly blank view: nothing to learn, and BatchNorm
-                continue  # in training mode needs more than one point
-            batch = to_batch([pair])
-            with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-                out = model(batch, ratio=args.train_ratio, sinkhorn_iters=args.sinkhorn_iters,
-                            deep=deep)
-                loss, parts = compute_loss(out, batch)
-            if torch.isfinite(loss):
-                (loss / args.accum).backward()
-            else:
-                ok = False
-            with torch.no_grad():
-                for pm, gm in [(out["matches0"], batch["gt_matches0"]),
-                               (out["matches1"], batch["gt_matches1"])]:
-                    c, p, g = match_counts(pm, gm)
-                    acc["correct"] += c
-                    acc["pred"] += p
-                    acc["gt"] += g
-            acc["loss"] += loss.item()
-            acc["loss_match"] += parts["loss_match"]
-            acc["loss_cls"] += parts["loss_cls"]
-            acc["loss_deep"] = acc.get("loss_deep", 0.0) + parts.get("loss_deep", 0.0)
+        pairs = [pool.get(int(i)) for i in rng.integers(0, len(pool), args.accum)]
+        if worker is not None:  # the second half of the pairs on the worker, beside the first
+            worker.submit(pairs[len(pairs) // 2:])
+            stats = [pair_gradient(model, pair, args, deep) for pair in pairs[:len(pairs) // 2]]
+            stats += worker.collect()
+        else:
+            stats = [pair_gradient(model, pair, args, deep) for pair in pairs]
+        for st in stats:
+            if st is None:
+                acc["few_points"] += 1
+                continue
+            ok = ok and st["ok"]
+            for kk in ("loss", "loss_match", "loss_cls", "correct", "pred", "gt"):
+                acc[kk] += st[kk]
+            acc["loss_deep"] = acc.get("loss_deep", 0.0) + st.get("loss_deep", 0.0)
             acc["n"] += 1
         if ok:
             for kk, v in grad_norms(model).items():
@@ -812,6 +918,8 @@ def main() -> None:
                   f"{pool.wait_time:.0f}s", flush=True)
     if pool.proc is not None:
         pool.proc.terminate()
+    if worker is not None:
+        worker.close()
     print("done", flush=True)
 
 
