@@ -8,7 +8,10 @@ range, as signed descriptors under a well-trained projection give: the engine's 
   <name>.safetensors        the weights, in the engine's format (docs/weights.md)
   <name>_cases.safetensors  inputs, options and every intermediate the Rust tests compare.
 With --check it regenerates into a temporary folder and fails if any committed tensor differs
-(the CI guard that the Rust engine is tested against what the reference computes today).
+(the CI guard that the Rust engine is tested against what the reference computes today): floats
+within 1e-5 of their largest magnitude, integers exactly, except the sharp model's matches and
+assignment scores, judged by tests/parity.rs's near-tie rule (``TIE_MODELS``), since its
+near-tied matches fall by each CPU's f32 rounding.
 """
 
 from __future__ import annotations
@@ -222,6 +225,54 @@ def generate(outdir: str, with_large: bool = True) -> None:
                   metadata={"cases": json.dumps(names)})
 
 
+# Models whose final projection is sharp enough that the reference's own plan has near-ties: the
+# platform's f32 GEMM rounding (log_p agrees to about 2e-6 of its range across CPUs) may decide a
+# near-tied match either way and moves the assignment scores by up to about 2e-5. For these, the
+# check applies tests/parity.rs's rule: a match may differ only where the committed log_p has a
+# near-tie (top two of the row or the column within TIE_EPS), those rows and columns leave the
+# score comparison, and the other scores agree within SCORE_TOL.
+TIE_MODELS = {"tiny_makegnn_sharp"}
+TIE_EPS = 1e-3
+SCORE_TOL = 1e-3
+
+
+def near_tie(lp: torch.Tensor, i: int, j: int) -> bool:
+    """Row i or column j of the committed log-assignment (dustbin last) is a near-tie."""
+    def gap(v: torch.Tensor) -> bool:
+        top = torch.sort(v, descending=True).values
+        return top.numel() < 2 or float(top[0] - top[1]) < TIE_EPS
+    m, n = lp.shape[0] - 1, lp.shape[1] - 1
+    return gap(lp[i, :n]) or gap(lp[:m, j])
+
+
+def compare_outputs(a, b, case: str) -> tuple[list[str], set[str]]:
+    """A tie model's case: its matches and assignment scores by the near-tie rule. Returns the
+    problems and the tensor names it judged."""
+    keys = [f"{case}.out.{k}" for k in ("matches0", "matches1", "mscores0", "mscores1")]
+    m0a, m1a, s0a, s1a = (a.get_tensor(k) for k in keys)
+    m0b, m1b, s0b, s1b = (b.get_tensor(k) for k in keys)
+    lp = a.get_tensor(f"{case}.log_p").float()
+    # (pruned cases keep the plan of their active points only: no row is judged a near-tie)
+    full = lp.numel() == (m0a.numel() + 1) * (m1a.numel() + 1)
+    lp = lp.reshape(m0a.numel() + 1, m1a.numel() + 1) if full else None
+    keep0 = torch.ones(m0a.numel(), dtype=torch.bool)
+    keep1 = torch.ones(m1a.numel(), dtype=torch.bool)
+    problems = []
+    for i in torch.nonzero(m0a != m0b).flatten().tolist():
+        for j in (int(m0a[i]), int(m0b[i])):
+            if j >= 0:
+                if lp is None or not near_tie(lp, i, j):
+                    problems.append(f"{case}: row {i} matched {int(m0b[i])}, committed "
+                                    f"{int(m0a[i])}, no near-tie")
+                keep1[j] = False
+        keep0[i] = False
+    keep1 &= m1a == m1b
+    for name, sa, sb, keep in (("mscores0", s0a, s0b, keep0), ("mscores1", s1a, s1b, keep1)):
+        if keep.any() and float((sa[keep] - sb[keep]).abs().max()) > SCORE_TOL:
+            problems.append(f"{case}.out.{name}: values differ")
+    return problems, set(keys)
+
+
 def compare(committed: str, fresh: str) -> list[str]:
     problems = []
     for fname in sorted(os.listdir(fresh)):
@@ -233,7 +284,15 @@ def compare(committed: str, fresh: str) -> list[str]:
             if set(a.keys()) != set(b.keys()):
                 problems.append(f"{fname}: tensor names differ")
                 continue
+            judged: set[str] = set()
+            if fname.removesuffix("_cases.safetensors") in TIE_MODELS:
+                for case in sorted({k.split(".")[0] for k in b.keys() if ".out.matches0" in k}):
+                    p, keys = compare_outputs(a, b, case)
+                    problems += [f"{fname}:{x}" for x in p]
+                    judged |= keys
             for k in b.keys():
+                if k in judged:
+                    continue
                 ta, tb = a.get_tensor(k), b.get_tensor(k)
                 if ta.shape != tb.shape or ta.dtype != tb.dtype:
                     problems.append(f"{fname}:{k}: shape/dtype differ")
