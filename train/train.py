@@ -509,6 +509,20 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
                     "cosine and the pool's growth start unless --phase-start says otherwise")
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX tiles)."""
+    probes = [getattr(torch.cpu, name, None)
+              for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if all(p is not None for p in probes):
+        return any(p() for p in probes)
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 def build_model(args, cfg: Config) -> MaKeGNN:
     """The model as the recipe trains it: init (or --init-weights), then the reparametrisations
     (folded on export)."""
@@ -673,9 +687,11 @@ def main() -> None:
                     help="how the undifferentiated Sinkhorn iterations run: the scaling form in f64 "
                     "(faster) or the log domain as inference runs it; the same iterates to float "
                     "rounding")
-    ap.add_argument("--amp", choices=["none", "bf16"], default="bf16",
+    ap.add_argument("--amp", choices=["auto", "none", "bf16"], default="auto",
                     help="bf16 autocast for the training forward (Sinkhorn stays f32); "
-                    "validation, BatchNorm estimation and exports are f32")
+                    "validation, BatchNorm estimation and exports are f32. auto: bf16 on a GPU "
+                    "or a CPU with native bf16 (AVX512-BF16 or AMX), else none (without them "
+                    "bf16 matrix products are emulated, about 10x slower than f32)")
     ap.add_argument("--seed", type=int, default=0, help="data seed (pairs) and init/sampler seed")
     ap.add_argument("--photos", choices=D.PHOTO_SETS, default="v4",
                     help="training photo set (data.py): v2-v4 add Debian photos")
@@ -715,6 +731,9 @@ def main() -> None:
         args.phase_start = start_step
     global DEVICE
     DEVICE = torch.device(args.device)
+    if args.amp == "auto":
+        args.amp = "bf16" if DEVICE.type != "cpu" or cpu_has_bf16() else "none"
+        print(f"--amp auto: {args.amp}", flush=True)
     set_loss_weights(args)
     torch.set_num_threads(args.threads)
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
