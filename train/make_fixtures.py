@@ -251,6 +251,11 @@ def compare_outputs(a, b, case: str) -> tuple[list[str], set[str]]:
     keys = [f"{case}.out.{k}" for k in ("matches0", "matches1", "mscores0", "mscores1")]
     m0a, m1a, s0a, s1a = (a.get_tensor(k) for k in keys)
     m0b, m1b, s0b, s1b = (b.get_tensor(k) for k in keys)
+    for k, ta, tb in zip(keys, (m0a, m1a, s0a, s1a), (m0b, m1b, s0b, s1b)):
+        if ta.shape != tb.shape or ta.dtype != tb.dtype:
+            return [f"{k}: shape/dtype differ"], set(keys)
+    if torch.equal(m0a, m0b) and not torch.equal(m1a, m1b):  # as parity.rs: both or neither
+        return [f"{case}.out.matches1: values differ"], set(keys)
     lp = a.get_tensor(f"{case}.log_p").float()
     # (pruned cases keep the plan of their active points only: no row is judged a near-tie)
     full = lp.numel() == (m0a.numel() + 1) * (m1a.numel() + 1)
