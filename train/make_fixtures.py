@@ -226,7 +226,7 @@ def generate(outdir: str, with_large: bool = True) -> None:
 
 
 # Models whose final projection is sharp enough that the reference's own plan has near-ties: the
-# platform's f32 GEMM rounding (log_p agrees to about 2e-6 of its range across CPUs) may decide a
+# platform's f32 rounding (log_p agreed to about 2e-6 of its range between two machines) may decide a
 # near-tied match either way and moves the assignment scores by up to about 2e-5. For these, the
 # check applies tests/parity.rs's rule: a match may differ only where the committed log_p has a
 # near-tie (top two of the row or the column within TIE_EPS), those rows and columns leave the
@@ -245,17 +245,18 @@ def near_tie(lp: torch.Tensor, i: int, j: int) -> bool:
     return gap(lp[i, :n]) or gap(lp[:m, j])
 
 
-def compare_outputs(a, b, case: str) -> tuple[list[str], set[str]]:
-    """A tie model's case: its matches and assignment scores by the near-tie rule. Returns the
-    problems and the tensor names it judged."""
-    keys = [f"{case}.out.{k}" for k in ("matches0", "matches1", "mscores0", "mscores1")]
-    m0a, m1a, s0a, s1a = (a.get_tensor(k) for k in keys)
-    m0b, m1b, s0b, s1b = (b.get_tensor(k) for k in keys)
-    for k, ta, tb in zip(keys, (m0a, m1a, s0a, s1a), (m0b, m1b, s0b, s1b)):
-        if ta.shape != tb.shape or ta.dtype != tb.dtype:
-            return [f"{k}: shape/dtype differ"], set(keys)
+def judged_keys(case: str) -> list[str]:
+    """The tensors of a tie model's case that ``compare_outputs`` judges."""
+    return [f"{case}.out.{k}" for k in ("matches0", "matches1", "mscores0", "mscores1")]
+
+
+def compare_outputs(a, b, case: str) -> list[str]:
+    """A tie model's case: its matches and assignment scores (of equal shapes and dtypes) by the
+    near-tie rule."""
+    m0a, m1a, s0a, s1a = (a.get_tensor(k) for k in judged_keys(case))
+    m0b, m1b, s0b, s1b = (b.get_tensor(k) for k in judged_keys(case))
     if torch.equal(m0a, m0b) and not torch.equal(m1a, m1b):  # as parity.rs: both or neither
-        return [f"{case}.out.matches1: values differ"], set(keys)
+        return [f"{case}.out.matches1: values differ"]
     lp = a.get_tensor(f"{case}.log_p").float()
     # (pruned cases keep the plan of their active points only: no row is judged a near-tie)
     full = lp.numel() == (m0a.numel() + 1) * (m1a.numel() + 1)
@@ -275,7 +276,7 @@ def compare_outputs(a, b, case: str) -> tuple[list[str], set[str]]:
     for name, sa, sb, keep in (("mscores0", s0a, s0b, keep0), ("mscores1", s1a, s1b, keep1)):
         if keep.any() and float((sa[keep] - sb[keep]).abs().max()) > SCORE_TOL:
             problems.append(f"{case}.out.{name}: values differ")
-    return problems, set(keys)
+    return problems
 
 
 def compare(committed: str, fresh: str) -> list[str]:
@@ -289,24 +290,25 @@ def compare(committed: str, fresh: str) -> list[str]:
             if set(a.keys()) != set(b.keys()):
                 problems.append(f"{fname}: tensor names differ")
                 continue
-            judged: set[str] = set()
+            tie_cases = set()
             if fname.removesuffix("_cases.safetensors") in TIE_MODELS:
-                for case in sorted({k.split(".")[0] for k in b.keys() if ".out.matches0" in k}):
-                    p, keys = compare_outputs(a, b, case)
-                    problems += [f"{fname}:{x}" for x in p]
-                    judged |= keys
+                tie_cases = {k.split(".")[0] for k in b.keys() if ".out.matches0" in k}
+            judged = {k for case in tie_cases for k in judged_keys(case)}
             for k in b.keys():
-                if k in judged:
-                    continue
                 ta, tb = a.get_tensor(k), b.get_tensor(k)
                 if ta.shape != tb.shape or ta.dtype != tb.dtype:
                     problems.append(f"{fname}:{k}: shape/dtype differ")
+                    tie_cases.discard(k.split(".")[0])
+                elif k in judged:
+                    continue
                 elif ta.is_floating_point():
                     tol = 1e-5 * max(1.0, float(tb.abs().max()) if tb.numel() else 1.0)
                     if ta.numel() and float((ta - tb).abs().max()) > tol:
                         problems.append(f"{fname}:{k}: values differ")
                 elif not torch.equal(ta, tb):
                     problems.append(f"{fname}:{k}: values differ")
+            for case in sorted(tie_cases):
+                problems += [f"{fname}:{x}" for x in compare_outputs(a, b, case)]
     return problems
 
 

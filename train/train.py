@@ -510,17 +510,10 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
 
 
 def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX tiles)."""
-    probes = [getattr(torch.cpu, name, None)
-              for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
-    if all(p is not None for p in probes):
-        return any(p() for p in probes)
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+    """Whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX tiles; torch's own probes,
+    absent from other torch versions than the pinned one: then no)."""
+    return any(getattr(torch.cpu, name, lambda: False)()
+               for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
 
 
 def build_model(args, cfg: Config) -> MaKeGNN:
