@@ -133,14 +133,16 @@ def feats(gray: np.ndarray, n: int) -> dict:
             "size": (gray.shape[1], gray.shape[0])}
 
 
-def holdout_set(count: int, n: int, seed: int = 100) -> list[dict]:
-    cache = f"{D.PAIRS_DIR}/eval_holdout_n{n}_s{seed}_c{count}.pt"
+def holdout_set(count: int, n: int, seed: int = 100, clean: bool = False) -> list[dict]:
+    """The held-out warps: full-strength photometric noise, or with ``clean`` the training
+    pairs' milder noise (the same geometry and other augmentations; a diagnostic set)."""
+    cache = f"{D.PAIRS_DIR}/eval_holdout_n{n}_s{seed}_c{count}{'_clean' if clean else ''}.pt"
     if os.path.exists(cache):
         return torch.load(cache, weights_only=False)
     photos = D.holdout_photos()
     out = []
     for i in range(count):
-        p = D.make_pair(photos, i, seed, n, pad=False, clean=False)
+        p = D.make_pair(photos, i, seed, n, pad=False, clean=clean)
         out.append({"f0": {"kpts": p["kpts0"], "desc": p["desc0"], "scores": p["scores0"],
                            "size": (D.WIDTH, D.HEIGHT)},
                     "f1": {"kpts": p["kpts1"], "desc": p["desc1"], "scores": p["scores1"],
@@ -486,6 +488,8 @@ def main() -> None:
     ap.add_argument("--plot", default=None, help="the plot (default: --md's path with .png)")
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--holdout-pairs", type=int, default=100)
+    ap.add_argument("--holdout-clean", action="store_true",
+                    help="the held-out warps with the training pairs' milder noise (diagnostic)")
     ap.add_argument("--sets", default="holdout,graf,tum")
     ap.add_argument("--ratio", type=float, default=128 / 2000,
                     help="BCAS sampling ratio (default: the service's, 128/2000; at 1024 "
@@ -513,7 +517,7 @@ def main() -> None:
     want = args.sets.split(",")
     sets = {}
     if "holdout" in want:
-        sets["holdout"] = (holdout_set(args.holdout_pairs, args.n), "H")
+        sets["holdout"] = (holdout_set(args.holdout_pairs, args.n, clean=args.holdout_clean), "H")
     if "graf" in want:
         sets["graf"] = (graf_set(args.n), "H")
     if "tum" in want:
