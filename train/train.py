@@ -510,8 +510,8 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
 
 
 def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX tiles; torch's own probes,
-    absent from other torch versions than the pinned one: then no)."""
+    """Whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX tiles), by torch's private
+    probes; a torch version without them gets no."""
     return any(getattr(torch.cpu, name, lambda: False)()
                for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
 
