@@ -657,11 +657,15 @@ def features_padded(rng, gray, n, pad: bool):
 
 
 def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, h: int = HEIGHT,
-              pad: bool = True, clean: bool = True) -> dict:
+              pad: bool = True, clean: bool = True, full_noise: float = 0.0) -> dict:
     """Pair ``index`` of data seed ``seed``: a random view of a photo and a random homography of
     it, augmented (``photometric``; ``clean`` for training pairs), SIFT -> RootSIFT top n per
     image, GT by reprojection. ``pad`` appends random points up to n (shards need a fixed n);
-    nreal0/1 say how many rows are real, and training uses only those."""
+    nreal0/1 say how many rows are real, and training uses only those. ``full_noise`` is the
+    share of pairs that get the full-strength noise even when ``clean``, drawn per pair from a
+    generator of its own, so the pair's other draws are those of the clean pair."""
+    if clean and full_noise > 0:
+        clean = bool(np.random.default_rng([seed, index, 1]).uniform() >= full_noise)
     rng = np.random.default_rng([seed, index])
     photo = photos[int(rng.integers(len(photos)))]
     img = load_photo(photo)
@@ -701,18 +705,45 @@ def val_cache(n: int, val_seed: int, kind: str = "v1") -> str:
         "_unseen" if kind == "unseen" else "")
 
 
-def train_cache(n: int, seed: int, photo_set: str) -> str:
-    """Shard dir of training pairs (train.py's default --cache)."""
-    return f"{PAIRS_DIR}/n{n}_s{seed}_p{photo_set[1:]}_d{DATA_VERSION}"
+def train_cache(n: int, seed: int, photo_set: str, full_noise: float = 0.0) -> str:
+    """Shard dir of training pairs (train.py's default --cache); a share of full-strength noise
+    (``make_pair``'s ``full_noise``) adds its per-mille: ..._d2_f500 for half."""
+    return f"{PAIRS_DIR}/n{n}_s{seed}_p{photo_set[1:]}_d{DATA_VERSION}" + (
+        f"_f{noise_permille(full_noise)}" if full_noise else "")
+
+
+def noise_permille(full_noise: float) -> int:
+    if not 0.0 <= full_noise <= 1.0:
+        raise ValueError(f"the full-noise share must lie in [0, 1], not {full_noise}")
+    return int(round(full_noise * 1000))
+
+
+def noise_share(text: str) -> float:
+    """argparse type of ``--full-noise``: a share in [0, 1], refused at parse time rather than
+    in a shard writer."""
+    try:
+        p = float(text)
+        noise_permille(p)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return p
+
+
+def shard_meta(seed: int, n: int, full_noise: float = 0.0) -> list[int]:
+    """A shard's meta row: seed, n, pairs per shard, DATA_VERSION, and the full-noise share in
+    per-mille when it is not zero (clean shards keep the four fields they always had)."""
+    return [seed, n, SHARD, DATA_VERSION] + ([noise_permille(full_noise)] if full_noise else [])
 
 
 def shard_path(cache: str, s: int) -> str:
     return os.path.join(cache, f"shard_{s:05d}.npz")
 
 
-def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str:
+def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int,
+                full_noise: float = 0.0) -> str:
     os.makedirs(cache, exist_ok=True)
-    pairs = [make_pair(photos, s * SHARD + j, seed, n) for j in range(SHARD)]
+    pairs = [make_pair(photos, s * SHARD + j, seed, n, full_noise=full_noise)
+             for j in range(SHARD)]
     arr = {}
     for k in ARRAY_KEYS:
         v = np.stack([p[k] for p in pairs])
@@ -722,7 +753,7 @@ def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str
             v = v.astype(np.int16)
         arr[k] = v
     arr["size"] = np.array([WIDTH, HEIGHT], np.float32)
-    arr["meta"] = np.array([seed, n, SHARD, DATA_VERSION], np.int64)
+    arr["meta"] = np.array(shard_meta(seed, n, full_noise), np.int64)
     path = shard_path(cache, s)
     tmp = f"{path}.{os.getpid()}.tmp.npz"  # per process: two runs may share a cache
     np.savez(tmp, **arr)
@@ -730,7 +761,7 @@ def write_shard(cache: str, s: int, photos: list[str], seed: int, n: int) -> str
     return path
 
 
-def shard_ready(cache: str, s: int, seed: int, n: int) -> bool:
+def shard_ready(cache: str, s: int, seed: int, n: int, full_noise: float = 0.0) -> bool:
     """Whether shard s exists, was made with these parameters and reads (a shard another process
     is renaming into place, or a damaged one, is not ready)."""
     path = shard_path(cache, s)
@@ -738,18 +769,19 @@ def shard_ready(cache: str, s: int, seed: int, n: int) -> bool:
         return False
     try:
         with np.load(path) as z:
-            return list(z["meta"]) == [seed, n, SHARD, DATA_VERSION]
+            return list(z["meta"]) == shard_meta(seed, n, full_noise)
     except (OSError, ValueError, KeyError):
         return False
 
 
-def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None = None) -> dict:
+def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None = None,
+               full_noise: float = 0.0) -> dict:
     """Load shard s, generating it first when missing or made with other parameters."""
     path = shard_path(cache, s)
-    if shard_ready(cache, s, seed, n):
+    if shard_ready(cache, s, seed, n, full_noise):
         z = np.load(path)
         return {k: z[k] for k in z.files}
-    write_shard(cache, s, photos if photos is not None else train_photos(), seed, n)
+    write_shard(cache, s, photos if photos is not None else train_photos(), seed, n, full_noise)
     z = np.load(path)
     return {k: z[k] for k in z.files}
 
@@ -786,6 +818,8 @@ def main() -> None:
     g.add_argument("--shards", default="0:8")
     g.add_argument("--jobs", type=int, default=1, help="processes, one shard each at a time")
     g.add_argument("--photos", choices=PHOTO_SETS, default="v1", help="training photo set")
+    g.add_argument("--full-noise", type=noise_share, default=0.0, metavar="P",
+                   help="share of pairs with the full-strength photometric noise (make_pair)")
     f = sub.add_parser("photos", help="fetch the Debian photos of a set (apt-get download)")
     f.add_argument("--out", default=PHOTO_DIR)
     f.add_argument("--set", default="v2", choices=list(DEBIAN_SETS),
@@ -805,7 +839,8 @@ def main() -> None:
     if args.cmd == "gen":
         a, b = (int(x) for x in args.shards.split(":"))
         t = time.time()
-        job = functools.partial(write_shard, args.out, photos=photos, seed=args.seed, n=args.n)
+        job = functools.partial(write_shard, args.out, photos=photos, seed=args.seed, n=args.n,
+                                full_noise=args.full_noise)
         with multiprocessing.Pool(args.jobs) as pool:  # forked: cv2 stays at one thread
             # in order, so shards become available to a training run from the front
             for done, (s, _) in enumerate(zip(range(a, b), pool.imap(job, range(a, b))), 1):

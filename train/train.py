@@ -148,11 +148,12 @@ def lr_at(args, step: int) -> float:
     return args.lr * (args.lr_min_ratio + (1 - args.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-def _generate(cache: str, start: int, end: int, seed: int, n: int, photos: list[str]) -> None:
+def _generate(cache: str, start: int, end: int, seed: int, n: int, photos: list[str],
+              full_noise: float) -> None:
     """Background process: write shards start..end-1 in order (skipping valid ones)."""
     cv2.setNumThreads(1)
     for s in range(start, end):
-        D.load_shard(cache, s, seed, n, photos)
+        D.load_shard(cache, s, seed, n, photos, full_noise)
 
 
 class Pool:
@@ -181,7 +182,7 @@ class Pool:
         ctx = mp.get_context("fork")
         self.proc = ctx.Process(target=_generate,
                                 args=(a.cache, a.first_shard, a.first_shard + end, a.seed, a.n,
-                                      self.photos), daemon=True)
+                                      self.photos, a.full_noise), daemon=True)
         self.proc.start()
 
     def ensure(self, step: int) -> None:
@@ -190,13 +191,15 @@ class Pool:
             t = time.time()
             if self.proc is not None:
                 a = self.args
-                while not D.shard_ready(a.cache, s, a.seed, a.n):
-                    if not self.proc.is_alive() and not D.shard_ready(a.cache, s, a.seed, a.n):
+                while not D.shard_ready(a.cache, s, a.seed, a.n, a.full_noise):
+                    if not self.proc.is_alive() and not D.shard_ready(a.cache, s, a.seed, a.n,
+                                                                      a.full_noise):
                         raise RuntimeError("the pair generator process died")
                     time.sleep(0.2)
                 self.wait_time += time.time() - t
             existed = os.path.exists(D.shard_path(self.args.cache, s))
-            shard = D.load_shard(self.args.cache, s, self.args.seed, self.args.n, self.photos)
+            shard = D.load_shard(self.args.cache, s, self.args.seed, self.args.n, self.photos,
+                                 self.args.full_noise)
             self.shards.append([real_part(p)
                                 for p in D.shard_pairs(shard, self.args.unmatched_px)])
             if not existed:
@@ -691,8 +694,11 @@ def main() -> None:
     ap.add_argument("--val-seed", type=int, default=1 + D.VAL_SEED_OFFSET,
                     help="data seed of the validation pairs (made from data.VAL_UNSEEN's "
                     "photos, never trained on, whatever the training set)")
+    ap.add_argument("--full-noise", type=D.noise_share, default=0.0, metavar="P",
+                    help="share of training pairs with the held-out set's full-strength "
+                    "photometric noise (data.make_pair); the rest get the clean noise")
     ap.add_argument("--cache", default=None, help="pair shard dir (default "
-                    "data.train_cache: PAIRS_DIR/n{n}_s{seed}_p{set}_d{DATA_VERSION})")
+                    "data.train_cache: PAIRS_DIR/n{n}_s{seed}_p{set}_d{DATA_VERSION}[_f{P}])")
     ap.add_argument("--init-shards", type=int, default=4)
     ap.add_argument("--first-shard", type=int, default=0, metavar="S",
                     help="the pool's first shard: a later phase draws pairs from S on, none of "
@@ -732,7 +738,7 @@ def main() -> None:
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
     model_module.SINKHORN_FREE = args.sinkhorn_free
     if args.cache is None:
-        args.cache = D.train_cache(args.n, args.seed, args.photos)
+        args.cache = D.train_cache(args.n, args.seed, args.photos, args.full_noise)
     os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "checkpoint.pt")
     log_path = os.path.join(args.out, "log.jsonl")
