@@ -13,8 +13,11 @@ mean corner error at 1/3/5/10 px (cv2.findHomography, 3 px, RANSAC and USAC-MAGS
 seeded 0 per call), pose AUC of max(angle error R, angle error t) at 5/10/20 degrees (essential
 matrix, RANSAC and USAC-MAGSAC, 1 px / mean focal, conf 0.99999). Models are also reported at the
 --sweep match thresholds, and every model minus every baseline with a 95% paired-bootstrap
-interval over pairs (``paired_deltas``). ``--ransac-full`` adds a RANSAC that runs all its
-iterations (``RANSAC_FULL``: the adaptive stop gives a matcher with few outliers few hypotheses).
+interval over pairs (``paired_deltas``); on homography sets each model's recall at precision
+90 and precision at the ratio test's recall, read off a threshold grid (``operating_points``);
+with several ``--weights``, each file minus each earlier one (``model_deltas``).
+``--ransac-full`` adds a RANSAC that runs all its iterations (``RANSAC_FULL``: the adaptive stop
+gives a matcher with few outliers few hypotheses).
 ``--weights`` takes safetensors files or training checkpoints, optionally as LABEL=PATH, repeated.
 """
 
@@ -307,6 +310,130 @@ def pose_metrics(pair: dict, m0: np.ndarray) -> dict:
             "recall": float("nan"), "ms": float(correct.sum()) / max(1, len(k0)), **errs}
 
 
+# ----------------------------------------------------------------------------- operating points
+
+# thresholds at which the operating-point curves are read (match scores are in (0, 1)); the
+# models run at a match threshold of 0, so every threshold of the grid comes from one pass
+CURVE_GRID = np.round(np.arange(0.0, 1.0, 0.01), 2)
+TARGET_PRECISION = 0.9
+RATIO_BASELINE = "NN + ratio 0.8"
+
+
+def threshold_counts(pair: dict, m0: np.ndarray, s0: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A homography pair's precision and recall (as ``homography_metrics`` defines them) of the
+    matches whose score exceeds t, for every t of CURVE_GRID."""
+    k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
+    i, j, err = match_errors(k0, k1, H, m0)
+    gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
+                            np.ones(len(k0), bool), np.ones(len(k1), bool))
+    passed = s0[i][None, :] > CURVE_GRID[:, None]
+    matches = passed.sum(1)
+    correct = (passed & (err < D.MATCH_PX)[None, :]).sum(1)
+    found = (passed & (gt0[i] == j)[None, :]).sum(1)
+    prec = np.where(matches > 0, correct / np.maximum(matches, 1), 0.0)
+    return prec, found / max(1, int((gt0 >= 0).sum()))
+
+
+def recall_at_precision(prec: np.ndarray, rec: np.ndarray, target: float) -> float:
+    """On mean curves over CURVE_GRID (rising threshold): the recall where the precision first
+    reaches ``target``, linear between grid points; nan if it never does."""
+    ok = prec >= target
+    if not ok.any():
+        return float("nan")
+    k = int(np.argmax(ok))
+    if k == 0:
+        return float(rec[0])
+    w = (target - prec[k - 1]) / (prec[k] - prec[k - 1])
+    return float(rec[k - 1] + w * (rec[k] - rec[k - 1]))
+
+
+def precision_at_recall(prec: np.ndarray, rec: np.ndarray, target: float) -> float:
+    """On mean curves over CURVE_GRID: the precision where the recall (falling as the threshold
+    rises) comes down to ``target``, linear between grid points; nan if it is below it at t=0."""
+    ok = rec >= target
+    if not ok.any():
+        return float("nan")
+    k = int(np.nonzero(ok)[0][-1])
+    if k == len(rec) - 1 or rec[k] == rec[k + 1]:
+        return float(prec[k])
+    w = (rec[k] - target) / (rec[k] - rec[k + 1])
+    return float(prec[k] + w * (prec[k + 1] - prec[k]))
+
+
+def _interval(est: float, boot: np.ndarray, signed: bool = False) -> str:
+    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    f = "+.1f" if signed else ".1f"
+    cell = f"{100 * est:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
+    return cell + (f" P(>0) {np.mean(boot > 0):.2f}" if signed else "")
+
+
+def operating_points(res, resamples: int = 2000, seed: int = 0) -> str:
+    """Homography sets: each model's recall at precision 90 and its precision at the ratio
+    test's recall (read off the threshold grid, so they do not depend on one match threshold),
+    its recall at precision 90 minus the ratio test's recall (above zero: precision >= 90 at a
+    recall above the ratio test's), each with a 95% paired-bootstrap interval over pairs."""
+    rng = np.random.default_rng(seed)
+    lines = ["| set | model | pairs | recall at precision 90 | minus the ratio test's recall | "
+             "precision at the ratio test's recall |", "|---|---|---|---|---|---|"]
+    for (s, m), r in res.items():
+        if "curve" not in r or (s, RATIO_BASELINE) not in res or len(r["rows"]) < 10:
+            continue
+        prec, rec = r["curve"]
+        base = np.array([x["recall"] for x in res[(s, RATIO_BASELINE)]["rows"]])
+        n = len(base)
+        idx = rng.integers(0, n, (resamples, n))
+
+        def point(sel):
+            p, c, b = prec[sel].mean(0), rec[sel].mean(0), base[sel].mean()
+            r90 = recall_at_precision(p, c, TARGET_PRECISION)
+            return r90, r90 - b, precision_at_recall(p, c, b)
+        est = point(slice(None))
+        boot = np.array([point(i) for i in idx])
+        lines.append(f"| {s} | {m} | {n} | {_interval(est[0], boot[:, 0])} | "
+                     f"{_interval(est[1], boot[:, 1], signed=True)} | "
+                     f"{_interval(est[2], boot[:, 2])} |")
+    return "\n".join(lines)
+
+
+def model_deltas(res, resamples: int = 2000, seed: int = 0) -> str:
+    """Every weights file minus every one listed before it, on the same pairs, with 95%
+    paired-bootstrap intervals: precision and each estimator's AUC at the match threshold (as
+    ``paired_deltas``) and, on homography sets, recall at precision 90 and precision at the
+    ratio test's recall (``operating_points``)."""
+    rng = np.random.default_rng(seed)
+    lines = ["| set | model | minus | pairs | recall at precision 90 | precision at the ratio "
+             "test's recall | precision | " + "".join(f"AUC {label} | "
+                                                      for _, label, _, _ in ESTIMATORS),
+             "|---|---|---|---|---|---|---|" + "---|" * len(ESTIMATORS)]
+    for s in dict.fromkeys(s for s, _ in res):
+        models = [m for (s2, m), r in res.items() if s2 == s and r.get("file")]
+        for a_i, a in enumerate(models):
+            for b in models[:a_i]:
+                ra, rb = res[(s, a)], res[(s, b)]
+                n = len(ra["rows"])
+                if n < 10:
+                    continue
+                idx = rng.integers(0, n, (resamples, n))
+                th = [3] if ra["kind"] == "H" else [10]
+                ops = ["-", "-"]
+                if "curve" in ra and (s, RATIO_BASELINE) in res:
+                    base = np.array([x["recall"] for x in res[(s, RATIO_BASELINE)]["rows"]])
+
+                    def diff(sel):
+                        pa, ca = ra["curve"][0][sel].mean(0), ra["curve"][1][sel].mean(0)
+                        pb, cb = rb["curve"][0][sel].mean(0), rb["curve"][1][sel].mean(0)
+                        t = base[sel].mean()
+                        return (recall_at_precision(pa, ca, TARGET_PRECISION)
+                                - recall_at_precision(pb, cb, TARGET_PRECISION),
+                                precision_at_recall(pa, ca, t) - precision_at_recall(pb, cb, t))
+                    est = diff(slice(None))
+                    boot = np.array([diff(i) for i in idx])
+                    ops = [_interval(est[k], boot[:, k], signed=True) for k in range(2)]
+                lines.append(f"| {s} | {a} | {b} | {n} | " + " | ".join(
+                    ops + _delta_cells(ra, rb, idx, th)) + " |")
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- main
 
 def run(sets, methods, threshold: float, sweep: list[float]):
@@ -327,6 +454,11 @@ def run(sets, methods, threshold: float, sweep: list[float]):
                         "s_per_pair": dt, "kind": kind, "scored": fn.scored}
 
             res[(sname, mname)] = at(threshold)
+            if fn.scored and kind == "H":
+                counts = [threshold_counts(p, m0, s0) for p, (m0, s0) in zip(pairs, outs)]
+                res[(sname, mname)]["curve"] = (np.array([c[0] for c in counts]),
+                                                np.array([c[1] for c in counts]))
+            res[(sname, mname)]["file"] = getattr(fn, "file", False)
             if fn.scored:
                 for th in sweep:
                     swept[(sname, f"{mname} @ {th:g}")] = at(th)
@@ -535,20 +667,23 @@ def main() -> None:
     pruned = {}
     for label, path in specs:
         model = load_any(path)
-        methods[label] = model_matcher(model, args.ratio, min([args.threshold, *sweep]))
+        # threshold 0: every mutual match with its score, re-thresholded per table (a threshold
+        # only filters the matches, docs/model.md)
+        methods[label] = model_matcher(model, args.ratio, 0.0)
+        methods[label].file = True
         for tp in [float(x) for x in args.prune.split(",") if x]:
             pruned[f"{label} prune {tp:g}"] = label
             methods[f"{label} prune {tp:g}"] = model_matcher(
-                model, args.ratio, min([args.threshold, *sweep]), prune=tp)
+                model, args.ratio, 0.0, prune=tp)
         for te in [float(x) for x in args.exit.split(",") if x]:
             pruned[f"{label} exit {te:g}"] = label
             methods[f"{label} exit {te:g}"] = model_matcher(
-                model, args.ratio, min([args.threshold, *sweep]), exit_confidence=te)
+                model, args.ratio, 0.0, exit_confidence=te)
         for both in [x for x in args.exit_prune.split(",") if x]:
             te, tp = (float(v) for v in both.split("/"))
             name = f"{label} exit {te:g} + prune {tp:g}"
             pruned[name] = label
-            methods[name] = model_matcher(model, args.ratio, min([args.threshold, *sweep]),
+            methods[name] = model_matcher(model, args.ratio, 0.0,
                                           prune=tp, exit_confidence=te)
     res, swept = run(sets, methods, args.threshold, sweep)
     table = summarise(res)
@@ -575,6 +710,18 @@ def main() -> None:
         table += ("\n\nModel minus baseline on the same pairs (percentage points), 95% paired "
                   "bootstrap interval over pairs (2000 resamples), AUC at 3 px (homographies) or "
                   "10 deg (poses):\n\n" + deltas)
+    ops = operating_points(res)
+    if ops.count("\n") > 1:
+        table += ("\n\nOperating points (homography sets), read off match thresholds "
+                  f"{CURVE_GRID[0]:g}-{CURVE_GRID[-1]:g} in steps of 0.01 from the same forward "
+                  "pass, linear between them; 95% paired bootstrap interval over pairs (2000 "
+                  "resamples, the ratio test's recall resampled with them):\n\n" + ops)
+    mdeltas = model_deltas(res)
+    if mdeltas.count("\n") > 1:
+        table += ("\n\nWeights file minus weights file on the same pairs (percentage points), "
+                  "95% paired bootstrap interval over pairs (2000 resamples); operating points "
+                  "as above, precision and AUC (3 px / 10 deg) at the match threshold:\n\n"
+                  + mdeltas)
     header = (f"# Matching evaluation\n\n{args.n} RootSIFT keypoints per image; BCAS ratio "
               f"{args.ratio:.4f}; match threshold {args.threshold}. weights: "
               f"{', '.join(args.weights) or 'none'}\n\n")
