@@ -786,6 +786,16 @@ def load_shard(cache: str, s: int, seed: int, n: int, photos: list[str] | None =
     return {k: z[k] for k in z.files}
 
 
+def ensure_shard(cache: str, s: int, photos: list[str], seed: int, n: int,
+                 full_noise: float = 0.0) -> bool:
+    """``write_shard`` unless shard s is already there with these parameters (``data.py gen``
+    over a range part of which exists makes only the rest); whether it wrote the shard."""
+    if shard_ready(cache, s, seed, n, full_noise):
+        return False
+    write_shard(cache, s, photos, seed, n, full_noise)
+    return True
+
+
 def shard_pairs(shard: dict, unmatched_px: float = UNMATCHED_PX) -> list[dict]:
     """The pairs of a loaded shard, one dict each, their labels re-cut at ``unmatched_px``
     (``relabel``)."""
@@ -811,7 +821,7 @@ def stats(p: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="cmd", required=True)
-    g = sub.add_parser("gen", help="generate shards start:end into --out")
+    g = sub.add_parser("gen", help="generate shards start:end into --out (those already there with these parameters are kept)")
     g.add_argument("--out", required=True)
     g.add_argument("--n", type=int, default=512)
     g.add_argument("--seed", type=int, default=0)
@@ -839,13 +849,17 @@ def main() -> None:
     if args.cmd == "gen":
         a, b = (int(x) for x in args.shards.split(":"))
         t = time.time()
-        job = functools.partial(write_shard, args.out, photos=photos, seed=args.seed, n=args.n,
-                                full_noise=args.full_noise)
+        job = functools.partial(ensure_shard, args.out, photos=photos, seed=args.seed,
+                                n=args.n, full_noise=args.full_noise)
         with multiprocessing.Pool(args.jobs) as pool:  # forked: cv2 stays at one thread
             # in order, so shards become available to a training run from the front
-            for done, (s, _) in enumerate(zip(range(a, b), pool.imap(job, range(a, b))), 1):
-                dt = time.time() - t
-                print(f"shard {s}: {done * SHARD / dt:.2f} pairs/s", flush=True)
+            made = 0
+            for s, wrote in zip(range(a, b), pool.imap(job, range(a, b))):
+                if not wrote:
+                    print(f"shard {s}: kept", flush=True)
+                    continue
+                made += 1
+                print(f"shard {s}: {made * SHARD / (time.time() - t):.2f} pairs/s", flush=True)
     else:
         rows = []
         for i in range(args.count):

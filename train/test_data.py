@@ -61,6 +61,10 @@ def test_share_is_part_of_the_cache_identity(photos, tmp_path):
     assert D.shard_ready(cache, 0, 5, 64, 0.5)
     assert not D.shard_ready(cache, 0, 5, 64, 0.0)
     assert not D.shard_ready(cache, 0, 5, 64, 0.25)
+    # data.py gen keeps a shard made with its parameters and remakes one made with others
+    assert not D.ensure_shard(cache, 0, photos, 5, 64, 0.5)
+    assert D.ensure_shard(cache, 0, photos, 5, 64, 0.25)
+    assert D.shard_ready(cache, 0, 5, 64, 0.25)
 
 
 @pytest.mark.parametrize("text", ["-0.1", "1.5", "half", "nan"])
