@@ -6,23 +6,12 @@ import argparse
 import os
 import sys
 
-import cv2
 import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def photos(tmp_path_factory):
-    """One synthetic textured 'photo' (smoothed noise: plenty of SIFT extrema)."""
-    rng = np.random.default_rng(0)
-    img = cv2.GaussianBlur(rng.integers(0, 256, (900, 1200, 3), dtype=np.uint8), (0, 0), 2.0)
-    path = str(tmp_path_factory.mktemp("photos") / "texture.png")
-    cv2.imwrite(path, img)
-    return [path]
 
 
 def _same(a: dict, b: dict) -> bool:

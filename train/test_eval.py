@@ -85,16 +85,10 @@ def test_operating_points_and_model_deltas():
     assert "| h | b | a | 20 | -5.0 [-5.0, -5.0] P(>0) 0.00 |" in deltas
 
 
-def test_holdout_clean_is_the_same_warps_with_the_training_noise(monkeypatch, tmp_path):
+def test_holdout_clean_is_the_same_warps_with_the_training_noise(photos, monkeypatch, tmp_path):
     """--holdout-clean: the held-out warps' geometry with the training pairs' noise, cached apart
     from the full-noise set so neither is read for the other."""
-    import cv2
-
-    rng = np.random.default_rng(0)
-    img = cv2.GaussianBlur(rng.integers(0, 256, (900, 1200, 3), dtype=np.uint8), (0, 0), 2.0)
-    photo = str(tmp_path / "texture.png")
-    cv2.imwrite(photo, img)
-    monkeypatch.setattr(E.D, "holdout_photos", lambda: [photo])
+    monkeypatch.setattr(E.D, "holdout_photos", lambda: photos)
     monkeypatch.setattr(E.D, "PAIRS_DIR", str(tmp_path / "pairs"))
     full = E.holdout_set(3, 96, seed=7)
     clean = E.holdout_set(3, 96, seed=7, clean=True)
@@ -103,11 +97,15 @@ def test_holdout_clean_is_the_same_warps_with_the_training_noise(monkeypatch, tm
     differ = 0
     for i, (f, c) in enumerate(zip(full, clean)):
         assert f["name"] == c["name"] and np.array_equal(f["H"], c["H"])
-        want = E.D.make_pair([photo], i, 7, 96, pad=False, clean=True)
+        want = E.D.make_pair(photos, i, 7, 96, pad=False, clean=True)
         assert np.array_equal(c["f0"]["desc"], want["desc0"])
         assert np.array_equal(c["f1"]["kpts"], want["kpts1"])
         differ += not np.array_equal(f["f1"]["desc"], c["f1"]["desc"])
     assert differ >= 1  # the two noises give other features
-    # a second call reads each set back from its own cache file
+    # a second call reads each set back from its own cache file: it makes no pair
+    def no_pairs(*args, **kwargs):
+        raise AssertionError("holdout_set made a pair instead of reading its cache")
+
+    monkeypatch.setattr(E.D, "make_pair", no_pairs)
     again = E.holdout_set(3, 96, seed=7, clean=True)
     assert all(np.array_equal(a["f1"]["desc"], c["f1"]["desc"]) for a, c in zip(again, clean))
