@@ -68,9 +68,11 @@ def to_batch(pairs: list[dict]) -> dict:
     return {k: v.to(DEVICE) for k, v in out.items()}
 
 
-def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> torch.Tensor:
-    """-mean_GT log P_ij - 1/2 mean_{unmatched A} log P_i,dust - 1/2 mean_{unmatched B} log P_dust,j,
-    per pair, averaged over the batch (a term with no members contributes 0)."""
+def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor,
+               weight0: torch.Tensor | None = None) -> torch.Tensor:
+    """-mean_GT w_i log P_ij - 1/2 mean_{unmatched A} log P_i,dust - 1/2 mean_{unmatched B} log P_dust,j,
+    per pair, averaged over the batch (a term with no members contributes 0). ``weight0`` (B, N0)
+    weighs each point of A's correspondence term (default 1: the plain mean)."""
     losses = []
     for b in range(log_p.shape[0]):
         lp = log_p[b]
@@ -78,7 +80,10 @@ def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> tor
         loss = lp.new_zeros(())
         pos = torch.nonzero(g0 >= 0).squeeze(1)
         if len(pos):
-            loss = loss - lp[pos, g0[pos]].mean()
+            terms = lp[pos, g0[pos]]
+            if weight0 is not None:
+                terms = terms * weight0[b, pos]
+            loss = loss - terms.mean()
         un0 = torch.nonzero(g0 == -1).squeeze(1)
         if len(un0):
             loss = loss - 0.5 * lp[un0, -1].mean()
@@ -87,6 +92,20 @@ def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> tor
             loss = loss - 0.5 * lp[-1, un1].mean()
         losses.append(loss)
     return torch.stack(losses).mean()
+
+
+def missed_by_mnn(desc0: torch.Tensor, desc1: torch.Tensor, gt0: torch.Tensor) -> torch.Tensor:
+    """(B, N0) bool: the ground-truth correspondences (i, gt0_i) that the descriptors' mutual
+    nearest neighbour (largest dot product, both ways) does not give."""
+    with torch.no_grad():
+        sim = desc0.float() @ desc1.float().transpose(1, 2)
+        nn0, nn1 = sim.argmax(2), sim.argmax(1)
+        pos = gt0 >= 0
+        g = gt0.clamp_min(0)
+        back = torch.gather(nn1, 1, g)
+        idx = torch.arange(gt0.shape[1], device=gt0.device).expand_as(gt0)
+        mutual_ok = (nn0 == g) & (back == idx)
+        return pos & ~mutual_ok
 
 
 def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -103,16 +122,22 @@ def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
 CLS_WEIGHT, CLS_REDUCE = 1.0, "mean"  # --cls-weight, --cls-reduce
 DEEP_WEIGHT = 0.0  # --deep-weight
+MISSED_WEIGHT = 1.0  # --missed-weight
 
 
 def compute_loss(out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
     """L_match + CLS_WEIGHT x (mean or sum over BCAS layers of L_cls) + DEEP_WEIGHT x the mean
-    L_match of the intermediate assignments (``log_p_layers``, deep supervision). the design's (docs/model.md) loss is weight
+    L_match of the intermediate assignments (``log_p_layers``, deep supervision), each L_match with
+    the correspondences mutual NN misses weighted MISSED_WEIGHT (1: plain). the design's (docs/model.md) loss is weight
     5 with the sum (30 x one layer's L_cls); the recipe averages the layers at weight 1, so the
     near-chance classification terms no longer swamp the matching loss's gradient."""
     gt0, gt1 = batch["gt_matches0"], batch["gt_matches1"]
-    lm = match_loss(out["log_p"], gt0, gt1)
-    ld = [match_loss(lp, gt0, gt1) for lp in out.get("log_p_layers", [])]
+    w0 = None
+    if MISSED_WEIGHT != 1.0:
+        missed = missed_by_mnn(batch["desc0"], batch["desc1"], gt0)
+        w0 = 1.0 + (MISSED_WEIGHT - 1.0) * missed.to(out["log_p"].dtype)
+    lm = match_loss(out["log_p"], gt0, gt1, w0)
+    ld = [match_loss(lp, gt0, gt1, w0) for lp in out.get("log_p_layers", [])]
     ldeep = torch.stack(ld).mean() if ld else lm.new_zeros(())
     gt_cat = torch.cat([gt0, gt1], 1)
     lc = [balanced_bce(torch.cat([g0, g1], 1), gt_cat) for g0, g1 in out["gammas"]]
@@ -498,6 +523,9 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--deep-weight", type=float, default=0.0, metavar="W",
                     help="deep supervision: W x the mean matching loss of the assignments after "
                     "the early-exit layers (model.exit_layers: 2-4 of 6), same head and Sinkhorn")
+    ap.add_argument("--missed-weight", type=float, default=1.0, metavar="W",
+                    help="weight of the matching loss's correspondence terms that the "
+                    "descriptors' mutual nearest neighbour misses (missed_by_mnn; 1: all equal)")
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: none)")
     ap.add_argument("--cls-weight", type=float, default=1.0)
     ap.add_argument("--cls-reduce", choices=["mean", "sum"], default="mean",
@@ -635,8 +663,9 @@ def grad_worker_main(shared, buf: torch.Tensor, conn, args, deep: tuple[int, ...
 
 
 def set_loss_weights(args) -> None:
-    global CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT
+    global CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT, MISSED_WEIGHT
     CLS_WEIGHT, CLS_REDUCE, DEEP_WEIGHT = args.cls_weight, args.cls_reduce, args.deep_weight
+    MISSED_WEIGHT = args.missed_weight
 
 
 def deep_layers(args, layers: int) -> tuple[int, ...]:
