@@ -96,16 +96,11 @@ def match_loss(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor,
 
 def missed_by_mnn(desc0: torch.Tensor, desc1: torch.Tensor, gt0: torch.Tensor) -> torch.Tensor:
     """(B, N0) bool: the ground-truth correspondences (i, gt0_i) that the descriptors' mutual
-    nearest neighbour (largest dot product, both ways) does not give."""
-    with torch.no_grad():
-        sim = desc0.float() @ desc1.float().transpose(1, 2)
-        nn0, nn1 = sim.argmax(2), sim.argmax(1)
-        pos = gt0 >= 0
-        g = gt0.clamp_min(0)
-        back = torch.gather(nn1, 1, g)
-        idx = torch.arange(gt0.shape[1], device=gt0.device).expand_as(gt0)
-        mutual_ok = (nn0 == g) & (back == idx)
-        return pos & ~mutual_ok
+    nearest neighbour (``eval.nn_match``, the baseline eval.py reports) does not give."""
+    found = [nn_match(d0.detach().float().cpu().numpy(), d1.detach().float().cpu().numpy(), None,
+                      True) for d0, d1 in zip(desc0, desc1)]
+    mnn = torch.from_numpy(np.stack(found)).to(gt0.device)
+    return (gt0 >= 0) & (mnn != gt0)
 
 
 def balanced_bce(gamma: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
