@@ -1,4 +1,4 @@
-"""Probe: does a fine position code let the network reject 3-5 px near misses?
+"""Probe: does a fine position code or local context let the network reject near misses?
 
 The shipped network's keypoint encoding barely changes for a 4 px move (`position_sensitivity.py`),
 so it cannot tell a 3-5 px near miss from a match by position. This probe fine-tunes a weights file
@@ -31,6 +31,14 @@ not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written ever
     ARGS="--steps 500 --data-seed 1 --lr 8e-5 --cosine --val-pairs 128"
     python train/probe_position_code.py --relpos 16 --out RUNS/probe_r16 $ARGS
     python train/probe_position_code.py --out RUNS/probe_ctrl $ARGS
+    # the locality term from the shipped file, against its control, 300 steps on 1280 pairs it
+    # never saw (shards 2432-2511 of train.py's half-full-noise seed-2 cache); three arms side
+    # by side on two cores, one thread each
+    ARGS="--steps 300 --data-seed 2 --full-noise 0.5 --first-shard 2432 --shards 80 --draw stream
+          --lr 5e-5 --lr-new 1e-2 --cosine --val-pairs 128 --threads 1"
+    python train/probe_position_code.py --out RUNS/local_ctrl $ARGS
+    python train/probe_position_code.py --local 0 --out RUNS/local0 $ARGS
+    python train/probe_position_code.py --local 0.5 --out RUNS/local05 $ARGS
 """
 import argparse
 import math
@@ -100,11 +108,43 @@ class RelPosSelfAttention(nn.Module):
         return self.base(x, y, w, bias=torch.einsum("bhnd,bhmd->bhnm", qa, kb) / math.sqrt(d))
 
 
+class LocalSelfAttention(nn.Module):
+    """``base`` (an ``Attention``) plus the locality term of ``--local``: head h's logits gain
+    -beta_h |p_i - p_j|^2 / sigma_h^2, sigma_h = 16, 32, 64, 128 px (at 640x480) for heads 0-3
+    (16 x 2^h in general), beta_h learnable from ``init``; beta_h = 0.5 weighs the attention by a
+    Gaussian of standard deviation sigma_h over the offset. Positions as for ``--relpos``."""
+
+    def __init__(self, base, init, slot):
+        super().__init__()
+        self.base, self.slot = base, slot
+        h = base.heads
+        sig = 16.0 * 2.0 ** np.arange(h) / (0.7 * 640)
+        self.register_buffer("inv_sig2", torch.tensor(1.0 / sig ** 2, dtype=torch.float32))
+        self.beta = nn.Parameter(torch.full((h,), float(init)))
+
+    def forward(self, x, y, w):
+        p = self.slot["p"].float()
+        d2 = torch.cdist(p, p).square()  # (B, n, n)
+        coef = (self.beta * self.inv_sig2)[None, :, None, None]
+        return self.base(x, y, w, bias=-coef * d2[:, None])
+
+
 def add_relpos(model, dims):
-    """Every ICA self-attention gains the ``--relpos`` term; the model records the normalised
-    positions of both images as each forward encodes them (image 0, then image 1)."""
-    slot = {"ps": []}
+    """Every ICA self-attention gains the ``--relpos`` term."""
     rng = np.random.default_rng(0)
+    add_self_term(model, lambda base, slot: RelPosSelfAttention(base, dims, slot, rng))
+
+
+def add_local(model, init):
+    """Every ICA self-attention gains the ``--local`` term."""
+    add_self_term(model, lambda base, slot: LocalSelfAttention(base, init, slot))
+
+
+def add_self_term(model, wrap):
+    """Every ICA self-attention becomes ``wrap(attention, slot)``; the model records the
+    normalised positions of both images as each forward encodes them (image 0, then image 1),
+    and ``slot["p"]`` holds those of the image being attended."""
+    slot = {"ps": []}
     encode, forward = model.encode, model.forward
 
     def enc(p, desc, scores):
@@ -117,7 +157,7 @@ def add_relpos(model, dims):
 
     model.encode, model.forward = enc, fwd_model
     for layer in model.ica:
-        layer.self_attn.attn = RelPosSelfAttention(layer.self_attn.attn, dims, slot, rng)
+        layer.self_attn.attn = wrap(layer.self_attn.attn, slot)
 
         def fwd(f0, f1, layer=layer):
             slot["p"] = slot["ps"][0]
@@ -136,6 +176,8 @@ def main():
                     default=os.path.join(here, "..", "weights", "makegnn_rootsift.safetensors"))
     ap.add_argument("--fourier", type=int, default=0, help="frequencies per axis (0: none)")
     ap.add_argument("--relpos", type=int, default=0, help="rotary dims per head (0: none)")
+    ap.add_argument("--local", type=float, default=None, metavar="BETA",
+                    help="locality term in the ICA self-attention, beta starting at BETA")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--lr", type=float, default=3e-5)
     ap.add_argument("--lr-new", "--lr-fourier", type=float, default=1e-3,
@@ -144,6 +186,9 @@ def main():
                     help="cosine to 5%% of both rates at --steps (default: constant)")
     ap.add_argument("--shards", type=int, default=80, help="training shards of n512, v4")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of the training pairs")
+    ap.add_argument("--first-shard", type=int, default=0, help="first training shard")
+    ap.add_argument("--full-noise", type=float, default=0.0,
+                    help="the training pairs' share of full-strength noise (train.py's)")
     ap.add_argument("--draw", choices=["step", "stream"], default="step",
                     help="pairs of a step: seeded by the step, or the next of one seed-0 stream")
     ap.add_argument("--val-pairs", type=int, default=0, help="pick.py validation pairs (0: skip)")
@@ -160,22 +205,27 @@ def main():
         model.kenc = FourierKenc(model.kenc, args.fourier)
     if args.relpos > 0:
         add_relpos(model, args.relpos)
+    if args.local is not None:
+        add_local(model, args.local)
     ema = T.WeightEMA(model, 0.99)
     ck = os.path.join(args.out, "ema.pt")
     state = os.path.join(args.out, "probe.pt")
 
     def is_new(name):
-        return name.startswith("kenc.lin.") or ".attn.a." in name or ".attn.b." in name
+        return (name.startswith("kenc.lin.") or ".attn.a." in name or ".attn.b." in name
+                or name.endswith(".attn.beta"))
 
     if not args.eval_only:
         M.SINKHORN_GRAD_ITERS = 10
         T.CLS_WEIGHT, T.CLS_REDUCE, T.DEEP_WEIGHT = 1.0, "mean", 1.0
         deep = tuple(M.exit_layers(len(model.bcas)))
-        # train.py's pool of the first --shards shards, real points, the 3-5 px band unmatched
+        # train.py's pool of --shards shards from --first-shard, real points, the 3-5 px band
+        # unmatched
+        cache = D.train_cache(512, args.data_seed, "v4", args.full_noise)
         pool = T.Pool(SimpleNamespace(init_shards=args.shards, phase_start=0, accum=8,
-                                      reuse=float("inf"),
-                                      cache=D.train_cache(512, args.data_seed, "v4"),
-                                      seed=args.data_seed, n=512, unmatched_px=3.0),
+                                      reuse=float("inf"), cache=cache, seed=args.data_seed,
+                                      n=512, unmatched_px=3.0, first_shard=args.first_shard,
+                                      full_noise=args.full_noise),
                       D.train_photos(photo_set="v4"))
         pool.ensure(0)
         new = [p for n, p in model.named_parameters() if is_new(n)]
@@ -193,6 +243,8 @@ def main():
             ema.state = st["ema"]
             start, hist = st["step"], st["hist"]
             print(f"resumed at step {start}", flush=True)
+        # bf16 where the CPU multiplies it natively (train.py's --amp auto), else f32
+        bf16 = T.cpu_has_bf16()
         rng = np.random.default_rng(0)
         for _ in range(start if args.draw == "stream" else 0):
             rng.integers(0, len(pool), 8)
@@ -214,7 +266,7 @@ def main():
                 if min(len(pair["kpts0"]), len(pair["kpts1"])) < T.MIN_POINTS:
                     continue
                 batch = T.to_batch([pair])
-                with torch.autocast("cpu", dtype=torch.bfloat16):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     out = model(batch, ratio=T.TRAIN_RATIO, sinkhorn_iters=100, deep=deep)
                     loss, parts = T.compute_loss(out, batch)
                 if torch.isfinite(loss):
@@ -227,9 +279,11 @@ def main():
             hist.append(lm_acc / max(1, n))
             if (step + 1) % 10 == 0:
                 wn = float(sum(p.detach().norm() ** 2 for p in new) ** 0.5) if new else 0.0
+                beta = " ".join(",".join(f"{b:.3f}" for b in p.detach().tolist())
+                                for n, p in model.named_parameters() if n.endswith(".beta"))
                 print(f"step {step + 1} loss_match {np.mean(hist[-10:]):.4f} "
-                      f"branch_w {wn:.4f} {(time.time() - t0) / (step + 1 - start):.1f} s/step",
-                      flush=True)
+                      f"branch_w {wn:.4f} {(time.time() - t0) / (step + 1 - start):.1f} s/step"
+                      + (f" beta {beta}" if beta else ""), flush=True)
             if (step + 1) % 50 == 0 or step + 1 == args.steps:
                 torch.save(ema.state, ck)
                 torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
