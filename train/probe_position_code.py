@@ -32,8 +32,8 @@ not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written ever
     python train/probe_position_code.py --relpos 16 --out RUNS/probe_r16 $ARGS
     python train/probe_position_code.py --out RUNS/probe_ctrl $ARGS
     # the locality term from the shipped file, against its control, 300 steps on 1280 pairs it
-    # never saw (shards 2432-2511 of train.py's half-full-noise seed-2 cache); three arms side
-    # by side on two cores, one thread each
+    # never saw (shards 2432-2511 of train.py's half-full-noise seed-2 cache); the three arms
+    # were run at the same time, one thread each
     ARGS="--steps 300 --data-seed 2 --full-noise 0.5 --first-shard 2432 --shards 80 --draw stream
           --lr 5e-5 --lr-new 1e-2 --cosine --val-pairs 128 --threads 1"
     python train/probe_position_code.py --out RUNS/local_ctrl $ARGS
@@ -187,7 +187,7 @@ def main():
     ap.add_argument("--shards", type=int, default=80, help="training shards of n512, v4")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of the training pairs")
     ap.add_argument("--first-shard", type=int, default=0, help="first training shard")
-    ap.add_argument("--full-noise", type=float, default=0.0,
+    ap.add_argument("--full-noise", type=D.noise_share, default=0.0,
                     help="the training pairs' share of full-strength noise (train.py's)")
     ap.add_argument("--draw", choices=["step", "stream"], default="step",
                     help="pairs of a step: seeded by the step, or the next of one seed-0 stream")

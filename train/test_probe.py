@@ -8,15 +8,15 @@ import model as M
 import probe_position_code as P
 
 
-def _pair(n=40, seed=0):
+def _pair(n=40, seed=0, b=1):
     g = torch.Generator().manual_seed(seed)
-    size = torch.tensor([[640.0, 480.0]])
+    size = torch.tensor([[640.0, 480.0]]).expand(b, 2)
     return {
-        "kpts0": torch.rand(1, n, 2, generator=g) * size,
-        "kpts1": torch.rand(1, n, 2, generator=g) * size,
+        "kpts0": torch.rand(b, n, 2, generator=g) * size[:, None],
+        "kpts1": torch.rand(b, n, 2, generator=g) * size[:, None],
         "size0": size, "size1": size,
-        "desc0": torch.randn(1, n, 128, generator=g),
-        "desc1": torch.randn(1, n, 128, generator=g),
+        "desc0": torch.randn(b, n, 128, generator=g),
+        "desc1": torch.randn(b, n, 128, generator=g),
     }
 
 
@@ -55,11 +55,16 @@ def test_local_term_adds_the_gaussian_logit():
         return base_forward(x, y, w, bias=bias)
 
     att.base.forward = spy
-    data = _pair(n=12)
+    # two pairs in the batch, so each image's term must come from its own pair's positions;
+    # n stays below torch.cdist's matrix-product path (n > 25), so the diagonal is exactly 0
+    data = _pair(n=12, b=2)
     m(data)
-    p0 = M.normalize_keypoints(data["kpts0"], data["size0"])[0]
-    i, j, h = 3, 7, 2
-    sigma = 16.0 * 2 ** h / (0.7 * 640)
-    want = -0.5 * float((p0[i] - p0[j]).square().sum()) / sigma ** 2
-    assert math.isclose(float(seen[0][0, h, i, j]), want, rel_tol=1e-4, abs_tol=1e-6)
-    assert float(seen[0][0, h, i, i]) == 0.0
+    assert len(seen) == 2  # layer 0's self-attention on image 0, then on image 1
+    for img, bias in enumerate(seen):
+        for pair in range(2):
+            p = M.normalize_keypoints(data[f"kpts{img}"], data[f"size{img}"])[pair]
+            for i, j, h in ((3, 7, 2), (0, 11, 0), (5, 1, 3)):
+                sigma = 16.0 * 2 ** h / (0.7 * 640)
+                want = -0.5 * float((p[i] - p[j]).square().sum()) / sigma ** 2
+                assert math.isclose(float(bias[pair, h, i, j]), want, rel_tol=1e-4, abs_tol=1e-6)
+            assert float(bias[pair, 1, 4, 4]) == 0.0
