@@ -58,6 +58,11 @@ import model as M  # noqa
 import train as T  # noqa
 
 
+# pixels per unit of the normalised position (model.normalize_keypoints) in a 640-px-wide image,
+# the scale at which the position terms' wavelengths and widths are set
+UNIT_PX = 0.7 * 640
+
+
 class FourierKenc(nn.Module):
     def __init__(self, base, freqs, dim=128):
         super().__init__()
@@ -87,7 +92,7 @@ class RelPosSelfAttention(nn.Module):
         nn.init.zeros_(self.a.weight)
         nn.init.zeros_(self.a.bias)
         # wavelengths 8 .. 512 px in normalised units (0.7 x 640 px = 1)
-        lam = np.geomspace(8.0, 512.0, nf) / (0.7 * 640)
+        lam = np.geomspace(8.0, 512.0, nf) / UNIT_PX
         ang = rng.uniform(0, 2 * np.pi, (h, nf))
         om = (2 * np.pi / lam)[None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
         self.register_buffer("omega", torch.tensor(om, dtype=torch.float32))  # (h, nf, 2)
@@ -118,7 +123,7 @@ class LocalSelfAttention(nn.Module):
         super().__init__()
         self.base, self.slot = base, slot
         h = base.heads
-        sig = 16.0 * 2.0 ** np.arange(h) / (0.7 * 640)
+        sig = 16.0 * 2.0 ** np.arange(h) / UNIT_PX
         self.register_buffer("inv_sig2", torch.tensor(1.0 / sig ** 2, dtype=torch.float32))
         self.beta = nn.Parameter(torch.full((h,), float(init)))
 
