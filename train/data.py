@@ -203,6 +203,7 @@ SHARD = 16
 MATCH_PX = 3.0
 UNMATCHED_PX = 5.0
 TIE_PX_PER_DESC = 1e-3
+PAD_KSIZE = 4.0  # SIFT size given to a padding point (px); training cuts padding away
 # Version of the training pairs: 2 = descriptor tie-break in the GT, clean photometric noise,
 # real-point counts stored (training slices padding away). Part of a shard's meta, so a cache of
 # another version is regenerated rather than mixed in.
@@ -547,16 +548,25 @@ def rootsift(desc: np.ndarray) -> np.ndarray:
 
 def extract(gray: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """OpenCV SIFT -> RootSIFT, top n by response. Returns kpts (m,2), desc (m,128), resp (m,)."""
+    return extract_full(gray, n)[:3]
+
+
+def extract_full(gray: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
+    """``extract`` plus each keypoint's SIFT size (diameter, px) and orientation (radians, from
+    OpenCV's degrees): kpts, desc, resp, ksize (m,), kori (m,)."""
     global _SIFT
     if _SIFT is None:
         _SIFT = cv2.SIFT_create(contrastThreshold=0.02)
     kps, desc = _SIFT.detectAndCompute(gray, None)
     if desc is None or len(kps) == 0:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32)
+        z = np.zeros(0, np.float32)
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), z, z, z
     resp = np.array([k.response for k in kps], np.float32)
     order = np.argsort(-resp, kind="stable")[:n]
     pts = np.array([k.pt for k in kps], np.float32)[order]
-    return pts, rootsift(desc[order]), resp[order]
+    ksize = np.array([k.size for k in kps], np.float32)[order]
+    kori = np.deg2rad(np.array([k.angle for k in kps], np.float64))[order].astype(np.float32)
+    return pts, rootsift(desc[order]), resp[order], ksize, kori
 
 
 def random_rootsift(rng: np.random.Generator, m: int) -> np.ndarray:
@@ -643,8 +653,12 @@ def relabel(pair: dict, unmatched_px: float) -> dict:
 
 
 def features_padded(rng, gray, n, pad: bool):
+    """SIFT features of an image (``extract_full``), padded to n rows with random points when
+    ``pad``: kpts, desc, scores, real, ksize, kori. The padding's size and orientation are
+    constants (PAD_KSIZE, 0), so they draw nothing from ``rng``: the pairs' other draws are
+    those they had before sizes and orientations were kept."""
     h, w = gray.shape
-    k, d, r = extract(gray, n)
+    k, d, r, z, o = extract_full(gray, n)
     s = r / max(float(r.max()), 1e-12) if len(r) else r
     real = np.ones(len(k), bool)
     if pad and len(k) < n:
@@ -653,7 +667,10 @@ def features_padded(rng, gray, n, pad: bool):
         d = np.concatenate([d, random_rootsift(rng, m)])
         s = np.concatenate([s, rng.uniform(0, 0.2, m).astype(np.float32)])
         real = np.concatenate([real, np.zeros(m, bool)])
-    return k.astype(np.float32), d.astype(np.float32), s.astype(np.float32), real
+        z = np.concatenate([z, np.full(m, PAD_KSIZE, np.float32)])
+        o = np.concatenate([o, np.zeros(m, np.float32)])
+    return (k.astype(np.float32), d.astype(np.float32), s.astype(np.float32), real,
+            z.astype(np.float32), o.astype(np.float32))
 
 
 def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, h: int = HEIGHT,
@@ -678,20 +695,26 @@ def make_pair(photos: list[str], index: int, seed: int, n: int, w: int = WIDTH, 
         H = H / H[2, 2]
     g0 = photometric(rng, im0, clean)
     g1 = photometric(rng, im1, clean)
-    k0, d0, s0, r0 = features_padded(rng, g0, n, pad)
-    k1, d1, s1, r1 = features_padded(rng, g1, n, pad)
+    k0, d0, s0, r0, z0, o0 = features_padded(rng, g0, n, pad)
+    k1, d1, s1, r1, z1, o1 = features_padded(rng, g1, n, pad)
     gt0, gt1 = ground_truth(k0, k1, H, (w, h), (w, h), r0, r1, desc0=d0, desc1=d1)
     size = np.array([w, h], np.float32)
     return {"kpts0": k0, "kpts1": k1, "size0": size, "size1": size.copy(), "desc0": d0,
             "desc1": d1, "scores0": s0, "scores1": s1, "gt_matches0": gt0, "gt_matches1": gt1,
             "H": H.astype(np.float64), "photo": os.path.basename(photo), "img0": g0, "img1": g1,
-            "nreal0": np.int64(r0.sum()), "nreal1": np.int64(r1.sum())}
+            "nreal0": np.int64(r0.sum()), "nreal1": np.int64(r1.sum()), "kscale0": z0,
+            "kscale1": z1, "kori0": o0, "kori1": o1}
 
 
 # ----------------------------------------------------------------------------- shard cache
 
 ARRAY_KEYS = ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "gt_matches0",
-              "gt_matches1", "H", "nreal0", "nreal1"]
+              "gt_matches1", "H", "nreal0", "nreal1", "kscale0", "kscale1", "kori0", "kori1"]
+# keys a shard written before SIFT sizes and orientations were kept lacks; it still loads
+OPTIONAL_KEYS = {"kscale0", "kscale1", "kori0", "kori1"}
+# per-point arrays of image 0 and image 1 (padding is appended after the real rows)
+POINT_KEYS = (["kpts0", "desc0", "scores0", "gt_matches0", "kscale0", "kori0"],
+              ["kpts1", "desc1", "scores1", "gt_matches1", "kscale1", "kori1"])
 
 
 VAL_SEED_OFFSET = 1_000_003  # train.py --seed S validates on pairs of data seed S + this
@@ -799,7 +822,8 @@ def ensure_shard(cache: str, s: int, photos: list[str], seed: int, n: int,
 def shard_pairs(shard: dict, unmatched_px: float = UNMATCHED_PX) -> list[dict]:
     """The pairs of a loaded shard, one dict each, their labels re-cut at ``unmatched_px``
     (``relabel``)."""
-    return [relabel({k: shard[k][j] for k in ARRAY_KEYS}, unmatched_px) for j in range(SHARD)]
+    keys = [k for k in ARRAY_KEYS if k in shard or k not in OPTIONAL_KEYS]
+    return [relabel({k: shard[k][j] for k in keys}, unmatched_px) for j in range(SHARD)]
 
 
 def load_pairs(cache: str, seed: int, n: int, count: int, photos: list[str],

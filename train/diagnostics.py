@@ -29,7 +29,7 @@ torch.set_num_threads(1)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
-from model import Attention, MaKeGNN  # noqa: E402
+from model import GEOMETRY_KEYS, Attention, MaKeGNN  # noqa: E402
 
 SERVICE_RATIO = 128 / 2000
 
@@ -114,17 +114,18 @@ def real_part(pair: dict) -> dict:
     m = int(pair.get("nreal0", len(pair["kpts0"])))
     n = int(pair.get("nreal1", len(pair["kpts1"])))
     out = dict(pair)
-    for k in ["kpts0", "desc0", "scores0", "gt_matches0"]:
-        out[k] = pair[k][:m]
-    for k in ["kpts1", "desc1", "scores1", "gt_matches1"]:
-        out[k] = pair[k][:n]
+    for keys, c in zip(D.POINT_KEYS, (m, n)):
+        for k in keys:
+            if k in pair:
+                out[k] = pair[k][:c]
     return out
 
 
 def to_input(pair: dict) -> dict:
     d = {}
-    for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"]:
-        d[k] = torch.from_numpy(np.asarray(pair[k], np.float32))[None]
+    for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"] + GEOMETRY_KEYS:
+        if k in pair:
+            d[k] = torch.from_numpy(np.asarray(pair[k], np.float32))[None]
     size = torch.tensor([[D.WIDTH, D.HEIGHT]], dtype=torch.float32)
     d["size0"], d["size1"] = size, size.clone()
     return d

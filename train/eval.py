@@ -88,6 +88,10 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float =
              "scores1": torch.from_numpy(f1["scores"])[None],
              "size0": torch.tensor([f0["size"]], dtype=torch.float32),
              "size1": torch.tensor([f1["size"]], dtype=torch.float32)}
+        for i, f in enumerate((f0, f1)):  # SIFT sizes and orientations, where the set has them
+            for key in ("kscale", "kori"):
+                if key in f:
+                    d[f"{key}{i}"] = torch.from_numpy(np.asarray(f[key], np.float32))[None]
         with torch.no_grad():
             out = model(d, ratio=ratio, threshold=threshold, prune=prune,
                         exit_confidence=exit_confidence)
@@ -130,10 +134,10 @@ def nn_matcher(ratio: float | None, mutual: bool) -> Matcher:
 # ----------------------------------------------------------------------------- data
 
 def feats(gray: np.ndarray, n: int) -> dict:
-    k, d, r = D.extract(gray, n)
+    k, d, r, z, o = D.extract_full(gray, n)
     s = r / max(float(r.max()), 1e-12) if len(r) else r
     return {"kpts": k, "desc": d, "scores": s.astype(np.float32),
-            "size": (gray.shape[1], gray.shape[0])}
+            "size": (gray.shape[1], gray.shape[0]), "kscale": z, "kori": o}
 
 
 def holdout_set(count: int, n: int, seed: int = 100, clean: bool = False) -> list[dict]:
@@ -141,16 +145,17 @@ def holdout_set(count: int, n: int, seed: int = 100, clean: bool = False) -> lis
     pairs' milder noise (the same geometry and other augmentations; a diagnostic set)."""
     cache = f"{D.PAIRS_DIR}/eval_holdout_n{n}_s{seed}_c{count}{'_clean' if clean else ''}.pt"
     if os.path.exists(cache):
-        return torch.load(cache, weights_only=False)
+        out = torch.load(cache, weights_only=False)
+        if all("kscale" in p["f0"] for p in out):  # a cache from before sizes were kept: remake
+            return out
     photos = D.holdout_photos()
     out = []
     for i in range(count):
         p = D.make_pair(photos, i, seed, n, pad=False, clean=clean)
-        out.append({"f0": {"kpts": p["kpts0"], "desc": p["desc0"], "scores": p["scores0"],
-                           "size": (D.WIDTH, D.HEIGHT)},
-                    "f1": {"kpts": p["kpts1"], "desc": p["desc1"], "scores": p["scores1"],
-                           "size": (D.WIDTH, D.HEIGHT)},
-                    "H": p["H"], "name": f"{p['photo']}#{i}"})
+        out.append({f"f{j}": {"kpts": p[f"kpts{j}"], "desc": p[f"desc{j}"],
+                              "scores": p[f"scores{j}"], "size": (D.WIDTH, D.HEIGHT),
+                              "kscale": p[f"kscale{j}"], "kori": p[f"kori{j}"]} for j in (0, 1)}
+                   | {"H": p["H"], "name": f"{p['photo']}#{i}"})
     os.makedirs(os.path.dirname(cache), exist_ok=True)
     torch.save(out, cache)
     return out

@@ -32,9 +32,13 @@ class Config:
     bcas_layers: int = 6
     encoder_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
     encoder_scores: bool = False
+    # the keypoint encoder also reads each keypoint's SIFT size and orientation
+    # (``keypoint_geometry``), as LightGlue's SIFT configuration does; not in the paper, and the
+    # Rust engine does not read it yet (a file with it fails the engine's shape checks)
+    encoder_scale_ori: bool = False
 
     def to_metadata(self) -> dict[str, str]:
-        return {
+        meta = {
             "descriptor_dim": str(self.descriptor_dim),
             "heads": str(self.heads),
             "ica_layers": str(self.ica_layers),
@@ -42,6 +46,9 @@ class Config:
             "encoder_channels": ",".join(str(c) for c in self.encoder_channels),
             "encoder_scores": "true" if self.encoder_scores else "false",
         }
+        if self.encoder_scale_ori:  # absent means false: existing files stay as they are
+            meta["encoder_scale_ori"] = "true"
+        return meta
 
     @staticmethod
     def from_metadata(meta: dict[str, str]) -> "Config":
@@ -52,6 +59,7 @@ class Config:
             bcas_layers=int(meta["bcas_layers"]),
             encoder_channels=[int(c) for c in meta["encoder_channels"].split(",") if c],
             encoder_scores=meta["encoder_scores"] == "true",
+            encoder_scale_ori=meta.get("encoder_scale_ori", "false") == "true",
         )
 
     @staticmethod
@@ -199,6 +207,24 @@ def normalize_keypoints(kpts: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
     center = size / 2
     scale = 0.7 * size.max(dim=1).values
     return (kpts - center[:, None, :]) / scale[:, None, None]
+
+
+# the per-keypoint inputs of ``Config.encoder_scale_ori``: SIFT size (diameter, px) and
+# orientation (radians) of each image's keypoints
+GEOMETRY_KEYS = ["kscale0", "kscale1", "kori0", "kori1"]
+# log2 of a SIFT size in units of the position normalisation (0.7 max(W, H)), plus this offset,
+# is about 0 for a size of 8 px in a 640-px-wide image
+SCALE_LOG_OFFSET = 6.0
+
+
+def keypoint_geometry(ksize: torch.Tensor, kori: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """(B, n, 3) encoder inputs of ``Config.encoder_scale_ori``: log2 of the SIFT size over
+    0.7 max(W, H) (the position normalisation, so the input does not change when an image and
+    its keypoints are resized together) plus SCALE_LOG_OFFSET, cos and sin of the orientation.
+    ksize, kori (B, n); size (B, 2) = (W, H)."""
+    unit = 0.7 * size.to(ksize.dtype).max(dim=1).values[:, None]
+    ls = torch.log2(ksize.clamp_min(1e-3) / unit) + SCALE_LOG_OFFSET
+    return torch.stack([ls, kori.cos(), kori.sin()], dim=-1)
 
 
 def nms_radius(p: torch.Tensor) -> float:
@@ -375,7 +401,7 @@ class MaKeGNN(nn.Module):
         self.cfg = cfg
         dim = cfg.descriptor_dim
         assert dim % cfg.heads == 0
-        in_ch = 3 if cfg.encoder_scores else 2
+        in_ch = 2 + int(cfg.encoder_scores) + 3 * int(cfg.encoder_scale_ori)
         self.kenc = MLP([in_ch, *cfg.encoder_channels, dim])
         self.ica = nn.ModuleList(ICALayer(dim, cfg.heads) for _ in range(cfg.ica_layers))
         self.bcas = nn.ModuleList(BCASLayer(dim) for _ in range(cfg.bcas_layers))
@@ -439,10 +465,22 @@ class MaKeGNN(nn.Module):
         self.final_proj.weight.copy_(proj_scale * torch.eye(dim))
         nn.init.zeros_(self.final_proj.bias)
 
-    def encode(self, kpts_n, desc, scores):
+    def geometry(self, data: dict, i: int) -> torch.Tensor | None:
+        """Image i's ``keypoint_geometry`` when the encoder reads it, else None."""
+        if not self.cfg.encoder_scale_ori:
+            return None
+        if f"kscale{i}" not in data or f"kori{i}" not in data:
+            raise KeyError(f"this model reads SIFT sizes and orientations: kscale{i} and kori{i}"
+                           " are missing from the input")
+        return keypoint_geometry(data[f"kscale{i}"], data[f"kori{i}"], data[f"size{i}"])
+
+    def encode(self, kpts_n, desc, scores, geom=None):
+        """desc + MLP([x, y, (score), (log size, cos ori, sin ori)])."""
         x = kpts_n
         if self.cfg.encoder_scores:
             x = torch.cat([kpts_n, scores[..., None]], dim=-1)
+        if self.cfg.encoder_scale_ori:
+            x = torch.cat([x, geom.to(x.dtype)], dim=-1)
         desc = torch.nn.functional.normalize(desc, p=2.0, dim=-1, eps=1e-12)
         return desc + self.kenc(x)
 
@@ -494,8 +532,8 @@ class MaKeGNN(nn.Module):
             s0 = kp0.new_ones((b, m))
         if s1 is None:
             s1 = kp1.new_ones((b, n))
-        f0 = self.encode(p0, data["desc0"], s0)
-        f1 = self.encode(p1, data["desc1"], s1)
+        f0 = self.encode(p0, data["desc0"], s0, self.geometry(data, 0))
+        f1 = self.encode(p1, data["desc1"], s1, self.geometry(data, 1))
         if keep:
             out["enc0"], out["enc1"] = f0, f1
         for layer in self.ica:
@@ -554,7 +592,8 @@ class MaKeGNN(nn.Module):
         p = [normalize_keypoints(kp0, data["size0"]), normalize_keypoints(kp1, data["size1"])]
         s = [data.get("scores0"), data.get("scores1")]
         s = [x if x is not None else kp.new_ones((1, c)) for x, kp, c in zip(s, (kp0, kp1), ns)]
-        f = [self.encode(p[0], data["desc0"], s[0]), self.encode(p[1], data["desc1"], s[1])]
+        f = [self.encode(p[0], data["desc0"], s[0], self.geometry(data, 0)),
+             self.encode(p[1], data["desc1"], s[1], self.geometry(data, 1))]
         out: dict = {"feats": [], "gammas": [], "indices": [], "active": []}
         if keep:
             out["enc0"], out["enc1"] = f[0], f[1]

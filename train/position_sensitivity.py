@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import data as D  # noqa: E402
 import eval as E  # noqa: E402
-from model import normalize_keypoints  # noqa: E402
+from model import keypoint_geometry, normalize_keypoints  # noqa: E402
 
 
 def main() -> None:
@@ -55,8 +55,12 @@ def main() -> None:
 
         def enc(k):
             with torch.no_grad():
-                kn = normalize_keypoints(torch.from_numpy(k)[None], size1)
-                return model.kenc(kn)[0].numpy()
+                x = normalize_keypoints(torch.from_numpy(k)[None], size1)
+                if model.cfg.encoder_scale_ori:  # the moved point keeps its size and orientation
+                    x = torch.cat([x, keypoint_geometry(
+                        torch.from_numpy(p["f1"]["kscale"])[None],
+                        torch.from_numpy(p["f1"]["kori"])[None], size1)], -1)
+                return model.kenc(x)[0].numpy()
 
         e1 = enc(p["f1"]["kpts"])
         enc_norm += list(np.linalg.norm(e1, axis=1))

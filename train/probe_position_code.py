@@ -41,6 +41,7 @@ not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written ever
     python train/probe_position_code.py --local 0.5 --out RUNS/local05 $ARGS
 """
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -76,6 +77,39 @@ class FourierKenc(nn.Module):
         a = x[..., :2, None] * self.f  # (..., 2, F)
         phi = torch.cat([a.sin(), a.cos()], -1).flatten(-2)
         return self.base(x) + self.lin(phi)
+
+
+class GeomKenc(nn.Module):
+    """``base`` (the file's keypoint encoder, which reads x, y) plus a zero-initialised linear
+    map of ``model.keypoint_geometry``'s (log size, cos, sin) into its first layer, before the
+    BatchNorm: with ``Config.encoder_scale_ori`` the encoder's input is [x, y, geometry], and
+    the branch is the three input columns that config's first layer adds. At zero the arm is
+    the file it fine-tunes."""
+
+    def __init__(self, base):
+        super().__init__()
+        self.base = base
+        first = base.lins[0]
+        self.geo = nn.Linear(3, first.out_features, bias=False)
+        nn.init.zeros_(self.geo.weight)
+        self.width = first.in_features
+
+    def forward(self, x):
+        b = self.base
+        h = b.lins[0](x[..., :self.width]) + self.geo(x[..., self.width:])
+        for i, lin in enumerate(b.lins):
+            if i > 0:
+                h = lin(h)
+            if i < len(b.bns):
+                h = torch.relu(b.bns[i](h))
+        return h
+
+
+def add_scale_ori(model):
+    """The ``--scale-ori`` arm: the encoder reads SIFT sizes and orientations through
+    ``GeomKenc``."""
+    model.cfg = dataclasses.replace(model.cfg, encoder_scale_ori=True)
+    model.kenc = GeomKenc(model.kenc)
 
 
 class RelPosSelfAttention(nn.Module):
@@ -152,9 +186,9 @@ def add_self_term(model, wrap):
     slot = {"ps": []}
     encode, forward = model.encode, model.forward
 
-    def enc(p, desc, scores):
+    def enc(p, desc, scores, geom=None):
         slot["ps"].append(p)
-        return encode(p, desc, scores)
+        return encode(p, desc, scores, geom)
 
     def fwd_model(*a, **kw):
         slot["ps"] = []
@@ -183,6 +217,8 @@ def main():
     ap.add_argument("--relpos", type=int, default=0, help="rotary dims per head (0: none)")
     ap.add_argument("--local", type=float, default=None, metavar="BETA",
                     help="locality term in the ICA self-attention, beta starting at BETA")
+    ap.add_argument("--scale-ori", action="store_true",
+                    help="the encoder also reads SIFT size and orientation (zero-initialised)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--lr", type=float, default=3e-5)
     ap.add_argument("--lr-new", "--lr-fourier", type=float, default=1e-3,
@@ -212,13 +248,15 @@ def main():
         add_relpos(model, args.relpos)
     if args.local is not None:
         add_local(model, args.local)
+    if args.scale_ori:
+        add_scale_ori(model)
     ema = T.WeightEMA(model, 0.99)
     ck = os.path.join(args.out, "ema.pt")
     state = os.path.join(args.out, "probe.pt")
 
     def is_new(name):
         return (name.startswith("kenc.lin.") or ".attn.a." in name or ".attn.b." in name
-                or name.endswith(".attn.beta"))
+                or name.endswith(".attn.beta") or name.startswith("kenc.geo."))
 
     if not args.eval_only:
         M.SINKHORN_GRAD_ITERS = 10

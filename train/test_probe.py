@@ -27,6 +27,8 @@ def _model():
     for mod in m.modules():  # nonzero residual branches, so the self-attention's output counts
         if isinstance(mod, M.Propagation):
             torch.nn.init.normal_(mod.mlp.lins[-1].weight, std=0.05)
+    # and a nonzero keypoint encoding, so the encoder's inputs count
+    torch.nn.init.normal_(m.kenc.lins[-1].weight, std=0.05)
     return m.eval()
 
 
@@ -68,3 +70,35 @@ def test_local_term_adds_the_gaussian_logit():
                 want = -0.5 * float((p[i] - p[j]).square().sum()) / sigma ** 2
                 assert math.isclose(float(bias[pair, h, i, j]), want, rel_tol=1e-4, abs_tol=1e-6)
             assert float(bias[pair, 1, 4, 4]) == 0.0
+
+
+def _with_geometry(data, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    b, n = data["kpts0"].shape[:2]
+    out = dict(data)
+    for i in (0, 1):
+        out[f"kscale{i}"] = 2.0 + 30.0 * torch.rand(b, n, generator=g)
+        out[f"kori{i}"] = 2 * math.pi * torch.rand(b, n, generator=g)
+    return out
+
+
+@torch.no_grad()
+def test_scale_ori_branch_at_zero_is_the_wrapped_model():
+    data = _with_geometry(_pair())
+    base = _model()
+    ref = base(data)["log_p"]
+    P.add_scale_ori(base)
+    assert base.cfg.encoder_scale_ori
+    assert torch.equal(base(data)["log_p"], ref)
+    torch.nn.init.normal_(base.kenc.geo.weight, std=0.5)
+    moved = base(data)["log_p"]
+    assert (moved - ref).abs().max() > 1e-3
+    # the branch is the config's extra input columns: a model built with encoder_scale_ori and
+    # the first layer [W, W_geo] computes the same function
+    full = M.MaKeGNN(M.Config(encoder_scale_ori=True)).eval()
+    state = {k.replace("kenc.base.", "kenc."): v for k, v in base.state_dict().items()
+             if not k.startswith("kenc.geo.")}
+    state["kenc.lins.0.weight"] = torch.cat([state["kenc.lins.0.weight"],
+                                             base.kenc.geo.weight], dim=1)
+    full.load_state_dict(state)
+    assert torch.allclose(full(data)["log_p"], moved, atol=1e-5)

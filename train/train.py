@@ -59,8 +59,9 @@ def to_batch(pairs: list[dict]) -> dict:
     """Stack pairs into a batch (they must have the same point counts; training passes one real
     pair at a time, ``real_part``)."""
     out = {}
-    for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"]:
-        out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.float32))
+    for k in ["kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1"] + model_module.GEOMETRY_KEYS:
+        if k in pairs[0]:
+            out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.float32))
     for k in ["gt_matches0", "gt_matches1"]:
         out[k] = torch.from_numpy(np.stack([p[k] for p in pairs]).astype(np.int64))
     size = torch.tensor([[D.WIDTH, D.HEIGHT]] * len(pairs), dtype=torch.float32)
