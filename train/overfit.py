@@ -39,10 +39,10 @@ def cut(pair: dict, n: int) -> dict:
     p = T.real_part(pair)
     m0, m1 = min(n, len(p["kpts0"])), min(n, len(p["kpts1"]))
     out = dict(p)
-    for k in ["kpts0", "desc0", "scores0"]:
-        out[k] = p[k][:m0]
-    for k in ["kpts1", "desc1", "scores1"]:
-        out[k] = p[k][:m1]
+    for keys, m in zip(D.POINT_KEYS, (m0, m1)):
+        for k in keys:
+            if k in p and not k.startswith("gt_"):
+                out[k] = p[k][:m]
     g0 = p["gt_matches0"][:m0].astype(np.int64)
     g1 = p["gt_matches1"][:m1].astype(np.int64)
     out["gt_matches0"] = np.where(g0 >= m1, -2, g0)
@@ -75,7 +75,7 @@ def main() -> None:
     cache = args.cache or D.train_cache(512, args.seed, "v4")
     pairs = [cut(p, args.n) for p in D.load_pairs(cache, args.seed, 512, args.pairs,
                                                    D.train_photos(photo_set="v4"))]
-    model = T.build_model(args, T.make_config("paper"))
+    model = T.build_model(args, T.make_config("paper", args.scale_ori))
     opt = T.build_optimizer(model, args)
     deep = T.deep_layers(args, len(model.bcas))
     model.train()

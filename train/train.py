@@ -51,8 +51,9 @@ SERVICE_RATIO = 128 / 2000  # the service's default, used by validation
 MIN_POINTS = 16  # training skips a pair with fewer real keypoints in either image
 
 
-def make_config(name: str) -> Config:
-    return Config.superglue() if name == "superglue" else Config.paper()
+def make_config(name: str, scale_ori: bool = False) -> Config:
+    cfg = Config.superglue() if name == "superglue" else Config.paper()
+    return dataclasses.replace(cfg, encoder_scale_ori=scale_ori)
 
 
 def to_batch(pairs: list[dict]) -> dict:
@@ -404,6 +405,41 @@ class HeadTemperature(torch.nn.Module):
         return t, w / self.init
 
 
+class GeometryColumns(torch.nn.Module):
+    """Parametrisation of the keypoint encoder's first weight as [W_pos | W_geo] (``--scale-ori``):
+    the columns that read ``model.keypoint_geometry`` (log size, cos, sin of the orientation)
+    are a tensor of their own, so they get their own learning rate (``--lr-geo``) where a file
+    without them is extended by zero columns and the rest of the network has long settled.
+    Exports fold it back into the plain ``kenc.lins.0.weight``."""
+
+    def __init__(self, geo: int = 3):
+        super().__init__()
+        self.geo = geo
+
+    def forward(self, w_pos: torch.Tensor, w_geo: torch.Tensor) -> torch.Tensor:
+        return torch.cat([w_pos, w_geo], dim=1)
+
+    def right_inverse(self, w: torch.Tensor):
+        return w[:, :-self.geo], w[:, -self.geo:]
+
+
+def add_geometry_columns(model: MaKeGNN) -> None:
+    from torch.nn.utils import parametrize
+
+    parametrize.register_parametrization(model.kenc.lins[0], "weight", GeometryColumns(),
+                                         unsafe=True)
+
+
+def with_zero_geometry(state: dict, cfg: Config) -> dict:
+    """A state dict of a file whose encoder does not read sizes and orientations, for the
+    ``encoder_scale_ori`` architecture: the first layer gains three zero columns, so the model
+    computes what the file does until they learn."""
+    out = dict(state)
+    w = out["kenc.lins.0.weight"]
+    out["kenc.lins.0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], 3)], dim=1)
+    return out
+
+
 def add_proj_reparam(model: MaKeGNN) -> None:
     from torch.nn.utils import parametrize
 
@@ -448,6 +484,8 @@ def plain_copy(model: MaKeGNN) -> MaKeGNN:
 def param_name_group(name: str) -> str:
     """Optimiser group of a parameter name (the parametrised projection's log scale on its
     own, the dustbin on its own, attention q/k weights on their own)."""
+    if name.startswith("kenc.lins.0.parametrizations.weight.original"):
+        return "kenc_geo" if name.endswith("original1") else group_of("kenc.lins.0.weight")
     if name.endswith("parametrizations.weight.original0"):
         return "proj_scale" if name.startswith("final_proj") else "attn_temp"
     return group_of(name)
@@ -473,13 +511,14 @@ def build_optimizer(model: torch.nn.Module, args) -> torch.optim.Optimizer:
         g = param_name_group(name)
         if g in ("ica_qk", "mkaca_qk"):
             key = "qk"
-        elif g in ("bin_score", "proj_scale", "attn_temp"):
+        elif g in ("bin_score", "proj_scale", "attn_temp", "kenc_geo"):
             key = g
         else:
             key = "base"
         groups.setdefault(key, []).append(p)
     mult = {"base": 1.0, "qk": args.lr_qk_mult, "bin_score": args.lr_bin / args.lr,
-            "proj_scale": args.lr_scale / args.lr, "attn_temp": args.lr_temp / args.lr}
+            "proj_scale": args.lr_scale / args.lr, "attn_temp": args.lr_temp / args.lr,
+            "kenc_geo": getattr(args, "lr_geo", args.lr) / args.lr}
     return torch.optim.Adam([{"params": ps, "lr_mult": mult[k], "name": k}
                              for k, ps in sorted(groups.items())], lr=args.lr)
 
@@ -529,6 +568,13 @@ def add_recipe_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--init", choices=["matching", "default"], default="matching",
                     help="matching: residual branches zero, final projection 14 x identity "
                          "(model.MaKeGNN.init_for_matching); default: PyTorch's init")
+    ap.add_argument("--scale-ori", action="store_true",
+                    help="the keypoint encoder also reads SIFT size and orientation "
+                    "(model.Config.encoder_scale_ori; an --init-weights file without them gains "
+                    "zero columns for them); not readable by the Rust engine yet")
+    ap.add_argument("--lr-geo", type=float, default=1e-3,
+                    help="learning rate of the encoder's size and orientation columns "
+                    "(--scale-ori, GeometryColumns)")
     ap.add_argument("--init-weights", default=None, metavar="FILE",
                     help="start from a weights file's tensors instead of --init (its architecture "
                     "must be --config's, its BatchNorm statistics are kept frozen): the run "
@@ -550,9 +596,13 @@ def build_model(args, cfg: Config) -> MaKeGNN:
     model = MaKeGNN(cfg)
     if args.init_weights:
         src = load_model(args.init_weights)
+        state = src.state_dict()
+        if cfg.encoder_scale_ori and not src.cfg.encoder_scale_ori:
+            state = with_zero_geometry(state, cfg)
+            src.cfg = dataclasses.replace(src.cfg, encoder_scale_ori=True)
         if src.cfg != cfg:
             sys.exit(f"{args.init_weights} is not the --config {args.config} architecture")
-        model.load_state_dict(src.state_dict())
+        model.load_state_dict(state)
     elif args.init == "matching":
         model.init_for_matching(14.0, qk_gain=args.qk_gain, cross_identity=args.cross_identity,
                                 self_identity=args.self_identity)
@@ -560,6 +610,8 @@ def build_model(args, cfg: Config) -> MaKeGNN:
         add_proj_reparam(model)
     if args.attn_temp > 0:
         add_attn_temperature(model, args.attn_temp)
+    if cfg.encoder_scale_ori:
+        add_geometry_columns(model)
     return model.to(DEVICE)
 
 
@@ -639,7 +691,7 @@ def grad_worker_main(shared, buf: torch.Tensor, conn, args, deep: tuple[int, ...
     set_loss_weights(args)
     model_module.SINKHORN_GRAD_ITERS = args.sinkhorn_grad_iters
     model_module.SINKHORN_FREE = args.sinkhorn_free
-    model = build_model(args, make_config(args.config))
+    model = build_model(args, make_config(args.config, args.scale_ori))
     params = list(model.parameters())
     for mine, theirs in zip([*params, *model.buffers()], [*shared[0], *shared[1]], strict=True):
         assert mine.shape == theirs.shape, "the worker's model differs from the main process's"
@@ -768,7 +820,7 @@ def main() -> None:
     ckpt_path = os.path.join(args.out, "checkpoint.pt")
     log_path = os.path.join(args.out, "log.jsonl")
 
-    cfg = make_config(args.config)
+    cfg = make_config(args.config, args.scale_ori)
     model = build_model(args, cfg)
     deep = deep_layers(args, len(model.bcas))
     init_state = {kk: v.detach().clone() for kk, v in plain_copy(model).state_dict().items()}
