@@ -65,12 +65,13 @@ def circular_median(a: np.ndarray) -> float:
     return float(a[int(np.argmin(cost))])
 
 
-def rescore(halves: list[np.ndarray], cols: list[int]) -> np.ndarray:
-    """Cross-fitted logistic scores of the rows of both halves from the feature columns
-    ``cols`` (row layout: see ``main``); returns (rows, 2): rescored value, correct."""
-    out = []
-    for h in (0, 1):
-        fit, test = halves[1 - h], halves[h]
+def rescore(feats: np.ndarray, even: np.ndarray, cols: list[int]) -> np.ndarray:
+    """Cross-fitted logistic scores of the rows of ``feats`` (layout: see ``main``) from the
+    feature columns ``cols``, fitted on the odd pairs' rows for the even pairs' and vice versa;
+    returns (rows, 2) in row order: the logit, correct."""
+    out = np.zeros((len(feats), 2))
+    for test_rows in (even, ~even):
+        fit, test = feats[~test_rows], feats[test_rows]
         x, y = torch.tensor(fit[:, cols]), torch.tensor(fit[:, 1])
         mu, sd = x.mean(0), x.std(0).clamp_min(1e-9)
         w = torch.zeros(len(cols) + 1, dtype=torch.float64, requires_grad=True)
@@ -85,8 +86,26 @@ def rescore(halves: list[np.ndarray], cols: list[int]) -> np.ndarray:
         opt.step(closure)
         with torch.no_grad():
             z = ((torch.tensor(test[:, cols]) - mu) / sd) @ w[:-1] + w[-1]
-        out.append(np.stack([z.numpy(), test[:, 1]], 1))
-    return np.concatenate(out)
+        out[test_rows] = np.stack([z.numpy(), test[:, 1]], 1)
+    return out
+
+
+def operating_points(score: np.ndarray, correct: np.ndarray, found: np.ndarray,
+                     pair: np.ndarray, n_gt: np.ndarray, ratio_recall: float) -> tuple[float, float]:
+    """``eval.py``'s recall at precision 90 and precision at the ratio test's recall, on the
+    mean curves over pairs of the matches whose ``score`` (a probability) exceeds each threshold
+    of ``eval.CURVE_GRID``."""
+    prec = np.zeros((len(n_gt), len(E.CURVE_GRID)))
+    rec = np.zeros_like(prec)
+    for q in range(len(n_gt)):
+        sel = pair == q
+        passed = score[sel][None, :] > E.CURVE_GRID[:, None]
+        m = passed.sum(1)
+        prec[q] = np.where(m > 0, (passed & correct[sel][None, :]).sum(1) / np.maximum(m, 1), 0)
+        rec[q] = (passed & found[sel][None, :]).sum(1) / max(1, n_gt[q])
+    p, r = prec.mean(0), rec.mean(0)
+    return (100 * E.recall_at_precision(p, r, E.TARGET_PRECISION),
+            100 * E.precision_at_recall(p, r, ratio_recall))
 
 
 def precision_at(r: np.ndarray, correct: int) -> float:
@@ -112,12 +131,18 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     match = E.model_matcher(E.load_any(args.weights), args.ratio, FLOOR)
     pairs = E.holdout_set(400, args.n)[: args.pairs]
-    # per match: score, correct, band, log2 size0, log2 size1, oracle |d ori|, |d scale| for both
-    # orientation signs, consensus |d ori|, |d scale|, pair index
-    rows = []
+    # per match: score, correct, band, log2 size0, log2 size1, oracle |d ori| for both
+    # orientation signs, oracle |d scale|, consensus |d ori|, |d scale|, pair index, found (the
+    # ground-truth correspondence, as eval.py's recall counts)
+    rows, n_gt, ratio_recall = [], [], []
     for pi, p in enumerate(pairs):
         k0, k1, H = p["f0"]["kpts"], p["f1"]["kpts"], p["H"]
         m0, s0 = match(p["f0"], p["f1"])
+        gt0, _ = D.ground_truth(k0, k1, H, p["f1"]["size"], p["f0"]["size"],
+                                np.ones(len(k0), bool), np.ones(len(k1), bool))
+        n_gt.append(int((gt0 >= 0).sum()))
+        mr = E.nn_match(p["f0"]["desc"], p["f1"]["desc"], 0.8, False)
+        ratio_recall.append(float(((mr == gt0) & (gt0 >= 0)).sum()) / max(1, n_gt[-1]))
         ii, jj, err = E.match_errors(k0, k1, H, m0)
         if len(ii) == 0:
             continue
@@ -133,7 +158,8 @@ def main() -> None:
         rows.append(np.stack([
             sc, err < D.MATCH_PX, band, np.log2(z0), np.log2(z1),
             np.abs(wrap(d_ori - rot)), np.abs(wrap(d_ori + rot)), np.abs(d_scale - scale),
-            np.abs(wrap(d_ori - c_ori)), np.abs(d_scale - c_scale), np.full(len(ii), pi)], 1))
+            np.abs(wrap(d_ori - c_ori)), np.abs(d_scale - c_scale), np.full(len(ii), pi),
+            gt0[ii] == jj], 1))
     r = np.concatenate(rows).astype(np.float64)
     above = r[r[:, 0] > args.threshold]
     # OpenCV's orientation sign against the image-coordinate rotation: the one the correct
@@ -161,16 +187,27 @@ def main() -> None:
     feats = np.concatenate([r[:, :2], np.log(s / (1 - s))[:, None], r[:, 3:5], r[:, [sign_col, 7]],
                             r[:, 8:10]], 1)
     # columns: 0 score, 1 correct, 2 logit, 3-4 log sizes, 5-6 oracle errors, 7-8 consensus
-    even = (r[:, 10] % 2) == 0
-    halves = [feats[even], feats[~even]]
+    pair = r[:, 10].astype(int)
+    even = (pair % 2) == 0
     correct = int(above[:, 1].sum())
     base = 100 * correct / len(above)
-    print(f"\nRescored (cross-fitted, {len(r)} matches above {FLOOR}): pooled precision at the "
-          f"{correct} correct matches of threshold {args.threshold} ({base:.1f} by score)")
+    rr = float(np.mean(ratio_recall))
+    ops = dict(score=r[:, 0], correct=r[:, 1] == 1, found=r[:, 11] == 1, pair=pair,
+               n_gt=np.array(n_gt), ratio_recall=rr)
+    r90, p_at = operating_points(**ops)
+    print(f"\nRescored (cross-fitted, {len(r)} matches above {FLOOR}). Pooled precision at the "
+          f"{correct} correct matches of threshold {args.threshold} ({base:.1f} by score); "
+          "eval.py's operating points on these pairs, recall at precision 90 and precision at "
+          f"the ratio test's recall ({100 * rr:.1f}): by score {r90:.1f} and {p_at:.1f}\n")
+    print("| scored by | pooled precision | recall at precision 90 | precision at the ratio "
+          "test's recall |")
+    print("|---|---|---|---|")
     for name, cols in (("score", [2]), ("score + sizes", [2, 3, 4]),
                        ("score + sizes + consensus errors", [2, 3, 4, 7, 8]),
                        ("score + sizes + oracle errors", [2, 3, 4, 5, 6])):
-        print(f"- {name}: {precision_at(rescore(halves, cols), correct):.1f}")
+        z = rescore(feats, even, cols)
+        r90, p_at = operating_points(**(ops | {"score": 1 / (1 + np.exp(-z[:, 0]))}))
+        print(f"| {name} | {precision_at(z, correct):.1f} | {r90:.1f} | {p_at:.1f} |")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Probe: does a fine position code or local context let the network reject near misses?
+"""Probe: does a fine position code, local context or SIFT geometry let the network reject
+its wrong matches?
 
 The shipped network's keypoint encoding barely changes for a 4 px move (`position_sensitivity.py`),
 so it cannot tell a 3-5 px near miss from a match by position. This probe fine-tunes a weights file
@@ -13,6 +14,11 @@ position branches, or none (the control); every arm sees the same pairs in the s
   frequencies per head with random directions and wavelengths log-spaced from 8 to 512 px (at
   640x480); W_a starts at zero, so the arm starts as the file it fine-tunes. A point can then
   attend to its neighbours by where they lie relative to it, which an absolute code cannot give.
+- `--local BETA`: a locality term in the ICA self-attention (``LocalSelfAttention``).
+- `--scale-ori`: the keypoint encoder also reads each keypoint's SIFT size and orientation
+  (``model.Config.encoder_scale_ori``) through three zero-initialised input columns of its first
+  layer (``GeomKenc``), at `--lr-new`; `geometry_consistency.py` measures what those inputs
+  could tell.
 
 It then prints the attention entropy per block kind (`diagnostics.py`, 16 validation pairs) and
 runs `near_misses.py` (thresholds 0.7 and 0.8, 100 warps), `position_sensitivity.py` (30
@@ -39,6 +45,13 @@ not exportable. `OUT/probe.pt` (model, optimizer, average, step) is written ever
     python train/probe_position_code.py --out RUNS/local_ctrl $ARGS
     python train/probe_position_code.py --local 0 --out RUNS/local0 $ARGS
     python train/probe_position_code.py --local 0.5 --out RUNS/local05 $ARGS
+    # SIFT size and orientation inputs from the shipped file, against a control, on the same
+    # pairs (the shards must be made by a data.py that keeps kscale/kori); run side by side
+    ARGS="--steps 300 --data-seed 2 --full-noise 0.5 --first-shard 2432 --shards 80 --draw stream
+          --lr 5e-5 --cosine --val-pairs 128 --threads 1"
+    python train/probe_position_code.py --out RUNS/so_ctrl $ARGS
+    python train/probe_position_code.py --scale-ori --lr-new 1e-3 --out RUNS/so3 $ARGS
+    python train/probe_position_code.py --scale-ori --lr-new 1e-2 --out RUNS/so2 $ARGS
 """
 import argparse
 import dataclasses
