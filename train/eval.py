@@ -38,6 +38,7 @@ cv2.setNumThreads(1)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
+import rescore as R  # noqa: E402
 from export import default_threshold, load_model  # noqa: E402
 from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
@@ -101,6 +102,34 @@ def model_matcher(model: MaKeGNN, ratio: float, threshold: float, prune: float =
     m = Matcher(match, scored=True)
     m.layers_run = layers_run
     return m
+
+
+def memoised(m: Matcher) -> Matcher:
+    """``m`` answering a pair it has seen (the same feature dicts) from memory, so that a
+    rescored variant reuses its forward passes."""
+    cache: dict = {}
+
+    def match(f0, f1):
+        key = (id(f0), id(f1))
+        if key not in cache:
+            cache[key] = (f0, f1, m(f0, f1))  # the dicts kept alive, so their ids stay theirs
+        return cache[key][2]
+    out = Matcher(match, m.scored)
+    out.__dict__.update({k: v for k, v in m.__dict__.items() if k not in ("fn", "scored")})
+    return out
+
+
+def rescored_matcher(base: Matcher, rescorer, threshold: float) -> Matcher:
+    """``base``'s mutual matches above ``rescore.FLOOR``, scored by ``rescorer``
+    (``rescore.Rescorer``: geometric consistency from the features' SIFT sizes and
+    orientations), kept above ``threshold`` (the rescorer's own, ``Matcher.threshold``)."""
+    def match(f0, f1):
+        m0, s0 = base(f0, f1)
+        p = R.rescore_pair(rescorer, m0, s0, f0, f1)
+        return np.where(p > 0, m0, -1), p
+    out = Matcher(match, scored=True)
+    out.threshold = threshold
+    return out
 
 
 def nn_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None,
@@ -458,7 +487,7 @@ def run(sets, methods, threshold: float, sweep: list[float]):
                                  for p, (m0, s0) in zip(pairs, outs)],
                         "s_per_pair": dt, "kind": kind, "scored": fn.scored}
 
-            res[(sname, mname)] = at(threshold)
+            res[(sname, mname)] = at(getattr(fn, "threshold", threshold))
             if fn.scored and kind == "H":
                 counts = [threshold_counts(p, m0, s0) for p, (m0, s0) in zip(pairs, outs)]
                 res[(sname, mname)]["curve"] = (np.array([c[0] for c in counts]),
@@ -644,6 +673,10 @@ def main() -> None:
                     "weights file also runs with each, compared with itself without")
     ap.add_argument("--exit-prune", default="",
                     help="early exit and pruning together, SHARE/THRESHOLD pairs, e.g. 0.3/0.1")
+    ap.add_argument("--rescorer", default=None, metavar="JSON",
+                    help="also run each weights file's matches rescored for geometric "
+                    "consistency (rescore.py; geometry_consistency.py --write-rescorer), at the "
+                    "rescorer's calibrated threshold, compared with the file itself")
     ap.add_argument("--ransac-full", action="store_true",
                     help="also estimate with a RANSAC that runs all its iterations (RANSAC_FULL)")
     args = ap.parse_args()
@@ -674,8 +707,15 @@ def main() -> None:
         model = load_any(path)
         # threshold 0: every mutual match with its score, re-thresholded per table (a threshold
         # only filters the matches, docs/model.md)
-        methods[label] = model_matcher(model, args.ratio, 0.0)
+        methods[label] = memoised(model_matcher(model, args.ratio, 0.0))
         methods[label].file = True
+        if args.rescorer:
+            with open(args.rescorer) as fh:
+                rescorer = R.Rescorer.loads(fh.read())
+            name = f"{label} rescored"
+            pruned[name] = label
+            methods[name] = rescored_matcher(methods[label], rescorer, rescorer.threshold)
+            methods[name].file = True
         for tp in [float(x) for x in args.prune.split(",") if x]:
             pruned[f"{label} prune {tp:g}"] = label
             methods[f"{label} prune {tp:g}"] = model_matcher(

@@ -32,9 +32,11 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import data as D  # noqa: E402
 import eval as E  # noqa: E402
+import rescore as R  # noqa: E402
+from export import default_threshold  # noqa: E402
+from rescore import FLOOR, wrap  # noqa: E402
 
 BANDS = ["correct", "3-5 px", "5-30 px", ">= 30 px"]
-FLOOR = 0.2  # the rescored candidates: mutual matches above this score
 
 
 def local_similarity(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -52,88 +54,46 @@ def local_similarity(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.nda
     return rot, scale
 
 
-def wrap(a: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.angle(np.exp(1j * a))
-
-
-def circular_median(a: np.ndarray) -> float:
-    """The angle minimising the sum of wrapped absolute differences (searched over the data)."""
-    if len(a) == 0:
-        return 0.0
-    cost = np.abs(wrap(a[:, None] - a[None, :])).sum(1)
-    return float(a[int(np.argmin(cost))])
-
-
 def rescore(feats: np.ndarray, even: np.ndarray, cols: list[int]) -> np.ndarray:
-    """Cross-fitted logistic scores of the rows of ``feats`` (layout: see ``main``) from the
-    feature columns ``cols``, fitted on the odd pairs' rows for the even pairs' and vice versa;
-    returns (rows, 2) in row order: the logit, correct."""
+    """Cross-fitted logistic scores of the rows of ``feats`` (``features``) from the columns
+    ``cols``, fitted on the odd pairs' rows for the even pairs' and vice versa; returns (rows, 2)
+    in row order: the logit, correct."""
     out = np.zeros((len(feats), 2))
     for test_rows in (even, ~even):
-        fit, test = feats[~test_rows], feats[test_rows]
-        x, y = torch.tensor(fit[:, cols]), torch.tensor(fit[:, 1])
-        mu, sd = x.mean(0), x.std(0).clamp_min(1e-9)
-        w = torch.zeros(len(cols) + 1, dtype=torch.float64, requires_grad=True)
-        opt = torch.optim.LBFGS([w], max_iter=300)
-
-        def closure():
-            opt.zero_grad()
-            z = ((x - mu) / sd) @ w[:-1] + w[-1]
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(z, y)
-            loss.backward()
-            return loss
-        opt.step(closure)
-        with torch.no_grad():
-            z = ((torch.tensor(test[:, cols]) - mu) / sd) @ w[:-1] + w[-1]
-        out[test_rows] = np.stack([z.numpy(), test[:, 1]], 1)
+        out[test_rows, 0] = apply(fit(feats[~test_rows], cols), feats[test_rows], cols)
+        out[test_rows, 1] = feats[test_rows, 1]
     return out
 
 
-def operating_points(score: np.ndarray, correct: np.ndarray, found: np.ndarray,
-                     pair: np.ndarray, n_gt: np.ndarray, ratio_recall: float) -> tuple[float, float]:
-    """``eval.py``'s recall at precision 90 and precision at the ratio test's recall, on the
-    mean curves over pairs of the matches whose ``score`` (a probability) exceeds each threshold
-    of ``eval.CURVE_GRID``."""
-    prec = np.zeros((len(n_gt), len(E.CURVE_GRID)))
+def curves(score: np.ndarray, correct: np.ndarray, found: np.ndarray, pair: np.ndarray,
+           n_pairs: int, n_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair, ``eval.threshold_counts``' precision and recall over ``eval.CURVE_GRID`` of the
+    matches whose ``score`` (a probability) exceeds each threshold: (pairs, grid) each."""
+    prec = np.zeros((n_pairs, len(E.CURVE_GRID)))
     rec = np.zeros_like(prec)
-    for q in range(len(n_gt)):
+    for q in range(n_pairs):
         sel = pair == q
         passed = score[sel][None, :] > E.CURVE_GRID[:, None]
         m = passed.sum(1)
         prec[q] = np.where(m > 0, (passed & correct[sel][None, :]).sum(1) / np.maximum(m, 1), 0)
         rec[q] = (passed & found[sel][None, :]).sum(1) / max(1, n_gt[q])
-    p, r = prec.mean(0), rec.mean(0)
-    return (100 * E.recall_at_precision(p, r, E.TARGET_PRECISION),
-            100 * E.precision_at_recall(p, r, ratio_recall))
+    return prec, rec
 
 
-def precision_at(r: np.ndarray, correct: int) -> float:
-    """Pooled precision of the fewest top-ranked rows of ``r`` (rescored, correct) that hold
-    ``correct`` correct ones."""
-    order = np.argsort(-r[:, 0], kind="stable")
-    cum = np.cumsum(r[order, 1])
-    top = int(np.searchsorted(cum, correct)) + 1
-    return 100 * correct / top
+def operating_points(prec: np.ndarray, rec: np.ndarray, ratio: np.ndarray) -> tuple[float, ...]:
+    """``eval.operating_points``' three figures on the mean curves: recall at precision 90, that
+    minus the ratio test's mean recall, precision at the ratio test's recall (percent)."""
+    p, r, b = prec.mean(0), rec.mean(0), ratio.mean()
+    r90 = E.recall_at_precision(p, r, E.TARGET_PRECISION)
+    return 100 * r90, 100 * (r90 - b), 100 * E.precision_at_recall(p, r, b)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", required=True)
-    ap.add_argument("--pairs", type=int, default=100, help="the first N of the 400 held-out warps")
-    ap.add_argument("--n", type=int, default=1024)
-    ap.add_argument("--ratio", type=float, default=128 / 2000)
-    ap.add_argument("--threshold", type=float, default=0.8)
-    ap.add_argument("--consensus", type=float, default=0.5,
-                    help="the matches whose median sets a pair's rotation and scale")
-    ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    match = E.model_matcher(E.load_any(args.weights), args.ratio, FLOOR)
-    pairs = E.holdout_set(400, args.n)[: args.pairs]
-    # per match: score, correct, band, log2 size0, log2 size1, oracle |d ori| for both
-    # orientation signs, oracle |d scale|, consensus |d ori|, |d scale|, pair index, found (the
-    # ground-truth correspondence, as eval.py's recall counts)
+def collect(match, pairs: list[dict], consensus: float):
+    """Every match above FLOOR of ``match`` on ``pairs`` (held-out-warp dicts): rows of
+    score, correct, band, log2 size0, log2 size1, oracle |d ori| for both orientation signs,
+    oracle |d scale|, consensus |d ori|, |d scale|, pair index, found (the ground-truth
+    correspondence, as eval.py's recall counts); and per pair the GT count and the NN + ratio
+    test's recall."""
     rows, n_gt, ratio_recall = [], [], []
     for pi, p in enumerate(pairs):
         k0, k1, H = p["f0"]["kpts"], p["f1"]["kpts"], p["H"]
@@ -148,19 +108,84 @@ def main() -> None:
             continue
         band = np.digitize(err, [D.MATCH_PX, D.UNMATCHED_PX, 30.0])
         z0, z1 = p["f0"]["kscale"][ii], p["f1"]["kscale"][jj]
-        d_ori = wrap(p["f1"]["kori"][jj].astype(np.float64) - p["f0"]["kori"][ii])
+        o0, o1 = p["f0"]["kori"][ii], p["f1"]["kori"][jj]
+        d_ori = wrap(o1.astype(np.float64) - o0)
         d_scale = np.log2(z1 / z0)
         rot, scale = local_similarity(H, k0[ii])
-        sc = s0[ii]
-        strong = sc > args.consensus
-        c_ori = circular_median(d_ori[strong])
-        c_scale = float(np.median(d_scale[strong])) if strong.any() else 0.0
+        x = R.consistency_features(s0[ii], z0, z1, o0, o1, consensus)
         rows.append(np.stack([
-            sc, err < D.MATCH_PX, band, np.log2(z0), np.log2(z1),
+            s0[ii], err < D.MATCH_PX, band, np.log2(z0), np.log2(z1),
             np.abs(wrap(d_ori - rot)), np.abs(wrap(d_ori + rot)), np.abs(d_scale - scale),
-            np.abs(wrap(d_ori - c_ori)), np.abs(d_scale - c_scale), np.full(len(ii), pi),
-            gt0[ii] == jj], 1))
-    r = np.concatenate(rows).astype(np.float64)
+            x[:, 3], x[:, 4], np.full(len(ii), pi), gt0[ii] == jj], 1))
+    return np.concatenate(rows).astype(np.float64), np.array(n_gt), np.array(ratio_recall)
+
+
+def features(r: np.ndarray, sign_col: int) -> np.ndarray:
+    """Columns: 0 score, 1 correct, 2 logit of the score, 3-4 log2 sizes, 5-6 oracle
+    orientation and scale errors, 7-8 consensus orientation and scale errors."""
+    s = np.clip(r[:, 0], 1e-6, 1 - 1e-6)
+    return np.concatenate([r[:, :2], np.log(s / (1 - s))[:, None], r[:, 3:5],
+                           r[:, [sign_col, 7]], r[:, 8:10]], 1)
+
+
+RESCORINGS = (("score", [2]), ("score + sizes", [2, 3, 4]),
+              ("score + sizes + consensus errors", [2, 3, 4, 7, 8]),
+              ("score + sizes + oracle errors", [2, 3, 4, 5, 6]))
+
+
+def bootstrap(prec, rec, ratio, resamples: int = 2000, seed: int = 0) -> np.ndarray:
+    """``operating_points`` over pair resamples (the same resamples for every scoring, so the
+    intervals are paired, as eval.py's are)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(ratio), (resamples, len(ratio)))
+    return np.array([operating_points(prec[i], rec[i], ratio[i]) for i in idx])
+
+
+def precision_at(r: np.ndarray, correct: int) -> float:
+    """Pooled precision of the fewest top-ranked rows of ``r`` (rescored, correct) that hold
+    ``correct`` correct ones."""
+    order = np.argsort(-r[:, 0], kind="stable")
+    cum = np.cumsum(r[order, 1])
+    top = int(np.searchsorted(cum, correct)) + 1
+    return 100 * correct / top
+
+
+def val_pairs(count: int, n: int) -> list[dict]:
+    """``count`` validation pairs of the 12 unseen photos (pick.py's) as held-out-warp dicts."""
+    import diagnostics
+    vs = 1 + D.VAL_SEED_OFFSET
+    out = []
+    for p in D.load_pairs(D.val_cache(n, vs, "unseen"), vs, n, count, D.val_photos("unseen")):
+        p = diagnostics.real_part(p)
+        out.append({f"f{j}": {"kpts": p[f"kpts{j}"].astype(np.float32),
+                              "desc": p[f"desc{j}"].astype(np.float32),
+                              "scores": p[f"scores{j}"].astype(np.float32),
+                              "size": (D.WIDTH, D.HEIGHT), "kscale": p[f"kscale{j}"],
+                              "kori": p[f"kori{j}"]} for j in (0, 1)} | {"H": p["H"]})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--pairs", type=int, default=100, help="the first N of the 400 held-out warps")
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--ratio", type=float, default=128 / 2000)
+    ap.add_argument("--threshold", type=float, default=0.8)
+    ap.add_argument("--consensus", type=float, default=0.5,
+                    help="the matches whose median sets a pair's rotation and scale")
+    ap.add_argument("--fit-val", type=int, default=0, metavar="N",
+                    help="also fit each rescoring on N validation pairs of the unseen photos "
+                    "and report it on the held-out warps with paired-bootstrap intervals")
+    ap.add_argument("--write-rescorer", metavar="JSON",
+                    help="with --fit-val: write the fitted score + sizes + consensus rescoring "
+                    "(rescore.Rescorer) for eval.py --rescorer")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    match = E.model_matcher(E.load_any(args.weights), args.ratio, FLOOR)
+    pairs = E.holdout_set(400, args.n)[: args.pairs]
+    r, n_gt, ratio_recall = collect(match, pairs, args.consensus)
     above = r[r[:, 0] > args.threshold]
     # OpenCV's orientation sign against the image-coordinate rotation: the one the correct
     # matches agree with
@@ -182,32 +207,83 @@ def main() -> None:
               f"{100 * (do > 20).mean():.0f}% | {np.median(ds):.2f} | {100 * (ds > 0.5).mean():.0f}% "
               f"| {np.median(co):.1f} | {100 * (co > 20).mean():.0f}% | {np.median(cs):.2f} | "
               f"{100 * (cs > 0.5).mean():.0f}% |")
-    # cross-fitted rescoring of every match above the floor
-    s = np.clip(r[:, 0], 1e-6, 1 - 1e-6)
-    feats = np.concatenate([r[:, :2], np.log(s / (1 - s))[:, None], r[:, 3:5], r[:, [sign_col, 7]],
-                            r[:, 8:10]], 1)
-    # columns: 0 score, 1 correct, 2 logit, 3-4 log sizes, 5-6 oracle errors, 7-8 consensus
+    feats = features(r, sign_col)
     pair = r[:, 10].astype(int)
     even = (pair % 2) == 0
     correct = int(above[:, 1].sum())
-    base = 100 * correct / len(above)
-    rr = float(np.mean(ratio_recall))
-    ops = dict(score=r[:, 0], correct=r[:, 1] == 1, found=r[:, 11] == 1, pair=pair,
-               n_gt=np.array(n_gt), ratio_recall=rr)
-    r90, p_at = operating_points(**ops)
-    print(f"\nRescored (cross-fitted, {len(r)} matches above {FLOOR}). Pooled precision at the "
-          f"{correct} correct matches of threshold {args.threshold} ({base:.1f} by score); "
-          "eval.py's operating points on these pairs, recall at precision 90 and precision at "
-          f"the ratio test's recall ({100 * rr:.1f}): by score {r90:.1f} and {p_at:.1f}\n")
-    print("| scored by | pooled precision | recall at precision 90 | precision at the ratio "
-          "test's recall |")
-    print("|---|---|---|---|")
-    for name, cols in (("score", [2]), ("score + sizes", [2, 3, 4]),
-                       ("score + sizes + consensus errors", [2, 3, 4, 7, 8]),
-                       ("score + sizes + oracle errors", [2, 3, 4, 5, 6])):
+    curve_args = dict(correct=r[:, 1] == 1, found=r[:, 11] == 1, pair=pair, n_pairs=len(pairs),
+                      n_gt=n_gt)
+    rr = 100 * ratio_recall.mean()
+    print(f"\nRescored (cross-fitted on these pairs, {len(r)} matches above {FLOOR}); eval.py's "
+          f"operating points (the ratio test's recall {rr:.1f})\n")
+    print(f"| scored by | pooled precision at the {correct} correct matches of threshold "
+          f"{args.threshold} | recall at precision 90 | minus the ratio test's recall | "
+          "precision at the ratio test's recall |")
+    print("|---|---|---|---|---|")
+    for name, cols in RESCORINGS:
         z = rescore(feats, even, cols)
-        r90, p_at = operating_points(**(ops | {"score": 1 / (1 + np.exp(-z[:, 0]))}))
-        print(f"| {name} | {precision_at(z, correct):.1f} | {r90:.1f} | {p_at:.1f} |")
+        ops = operating_points(*curves(1 / (1 + np.exp(-z[:, 0])), **curve_args), ratio_recall)
+        print(f"| {name} | {precision_at(z, correct):.1f} | " + " | ".join(
+            f"{v:+.1f}" if k == 1 else f"{v:.1f}" for k, v in enumerate(ops)) + " |")
+    if args.fit_val:
+        vr, v_gt, _ = collect(match, val_pairs(args.fit_val, args.n), args.consensus)
+        vf = features(vr, sign_col)
+        print(f"\nFitted on {args.fit_val} validation pairs of the unseen photos ({len(vr)} "
+              f"matches above {FLOOR}), on the {len(pairs)} held-out warps; 95% paired-bootstrap "
+              "intervals over pairs\n")
+        print("| scored by | recall at precision 90 | minus the ratio test's recall | precision "
+              "at the ratio test's recall | recall at precision 90 minus by score's |")
+        print("|---|---|---|---|---|")
+        base = None
+        for name, cols in (("score (the network)", None),) + RESCORINGS[1:3]:
+            if cols is None:
+                prob = r[:, 0]
+            else:
+                w = fit(vf, cols)
+                prob = 1 / (1 + np.exp(-apply(w, feats, cols)))
+            pr, rc = curves(prob, **curve_args)
+            est, boot = operating_points(pr, rc, ratio_recall), bootstrap(pr, rc, ratio_recall)
+            if base is None:
+                base = (est, boot)
+            cells = [interval(est[k], boot[:, k], k == 1) for k in range(3)]
+            cells.append(interval(est[0] - base[0][0], boot[:, 0] - base[1][:, 0], True))
+            print(f"| {name} | " + " | ".join(cells) + " |")
+        if args.write_rescorer:
+            # the same fit in rescore.FEATURES' layout (logit, sizes, consensus errors)
+            cols = [2, 3, 4, 7, 8]
+            r_fit = R.fit(vf[:, cols], vf[:, 1], list(range(5)))
+            # its threshold: the lowest of eval.CURVE_GRID at which the rescored matches'
+            # precision on the validation pairs (mean over pairs) reaches the network's at the
+            # file's own calibrated threshold
+            own = default_threshold(args.weights)
+            v_args = dict(correct=vr[:, 1] == 1, found=vr[:, 11] == 1,
+                          pair=vr[:, 10].astype(int), n_pairs=args.fit_val, n_gt=v_gt)
+            net_p = curves(vr[:, 0], **v_args)[0].mean(0)
+            k = int(np.argmin(np.abs(E.CURVE_GRID - own)))
+            res_p = curves(r_fit(vf[:, cols]), **v_args)[0].mean(0)
+            ok = np.nonzero(res_p >= net_p[k])[0]
+            r_fit.threshold = float(E.CURVE_GRID[ok[0]]) if len(ok) else 0.5
+            print(f"\nvalidation precision of the network at its threshold {own:g}: "
+                  f"{100 * net_p[k]:.1f}; rescored threshold {r_fit.threshold:g} "
+                  f"(precision {100 * res_p[ok[0] if len(ok) else 50]:.1f})")
+            with open(args.write_rescorer, "w") as fh:
+                fh.write(r_fit.dumps() + "\n")
+            print(f"\nwrote {args.write_rescorer}: {r_fit.dumps()}")
+
+
+def fit(feats: np.ndarray, cols: list[int]) -> R.Rescorer:
+    """``rescore.fit`` of correctness on the columns ``cols`` of ``features``' layout."""
+    return R.fit(feats, feats[:, 1], cols)
+
+
+def apply(fitted: R.Rescorer, feats: np.ndarray, cols: list[int]) -> np.ndarray:
+    return fitted.logit(feats)
+
+
+def interval(est: float, boot: np.ndarray, signed: bool) -> str:
+    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    f = "+.1f" if signed else ".1f"
+    return f"{est:{f}} [{lo:{f}}, {hi:{f}}]"
 
 
 if __name__ == "__main__":

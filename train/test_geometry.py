@@ -1,9 +1,11 @@
-"""geometry_consistency.py's local rotation and scale of a homography, and its angle helpers."""
+"""geometry_consistency.py's local rotation and scale of a homography; rescore.py's angle
+helpers, consistency features and rescorer."""
 import math
 
 import numpy as np
 
 import geometry_consistency as G
+import rescore as R
 
 
 def test_local_similarity_of_a_similarity_is_its_rotation_and_scale():
@@ -33,9 +35,47 @@ def test_local_similarity_matches_a_numerical_jacobian():
 
 
 def test_wrap_and_circular_median():
-    assert np.allclose(G.wrap(np.array([3 * math.pi / 2, -3 * math.pi / 2, 0.5])),
+    assert np.allclose(R.wrap(np.array([3 * math.pi / 2, -3 * math.pi / 2, 0.5])),
                        [-math.pi / 2, math.pi / 2, 0.5])
     # angles clustered across the +-pi seam: the median is in the cluster, not near 0
     a = np.array([math.pi - 0.1, -math.pi + 0.05, math.pi - 0.02, 0.3])
-    m = G.circular_median(a)
-    assert abs(G.wrap(np.array([m - math.pi]))[0]) < 0.11
+    m = R.circular_median(a)
+    assert abs(R.wrap(np.array([m - math.pi]))[0]) < 0.11
+
+
+def test_consistency_features_measure_against_the_pairs_own_consensus():
+    rng = np.random.default_rng(0)
+    m = 40
+    size0 = rng.uniform(2, 20, m)
+    ori0 = rng.uniform(0, 2 * math.pi, m)
+    # a pair turned by 170 degrees and scaled by 2: every match agrees, except the last one,
+    # which is off by 90 degrees and by a factor 4 in size, and has a weak score
+    size1, ori1 = 2 * size0, ori0 + math.radians(170)
+    size1[-1] *= 4
+    ori1[-1] += math.pi / 2
+    score = np.full(m, 0.9)
+    score[-1] = 0.3
+    x = R.consistency_features(score, size0, size1, ori0, ori1)
+    assert x.shape == (m, 5)
+    assert np.allclose(x[:-1, 3:], 0, atol=1e-9)
+    assert math.isclose(x[-1, 3], math.pi / 2, rel_tol=1e-9)
+    assert math.isclose(x[-1, 4], 2.0, rel_tol=1e-9)
+    assert np.allclose(x[:, 1], np.log2(size0)) and np.allclose(x[:, 2], np.log2(size1))
+    assert math.isclose(x[0, 0], math.log(0.9 / 0.1), rel_tol=1e-9)
+
+
+def test_rescorer_fits_round_trips_and_rescores_only_candidates():
+    rng = np.random.default_rng(1)
+    n = 2000
+    x = rng.normal(size=(n, 5))
+    correct = (x[:, 0] - 2 * x[:, 3] + rng.normal(scale=0.5, size=n)) > 0
+    r = R.fit(x, correct, [0, 1, 2, 3, 4])
+    assert r.w[0] > 0 and r.w[3] < 0 and abs(r.w[1]) < abs(r.w[3])
+    again = R.Rescorer.loads(r.dumps())
+    assert again == r and np.allclose(again(x), r(x))
+    m0 = np.array([1, -1, 0, 2])
+    s0 = np.array([0.9, 0.0, 0.1, 0.6], np.float32)
+    f = {"kscale": np.array([4.0, 5.0, 6.0, 7.0]), "kori": np.array([0.1, 0.2, 0.3, 0.4])}
+    p = R.rescore_pair(r, m0, s0, f, f)
+    assert p[1] == 0 and p[2] == 0  # unmatched, and below rescore.FLOOR
+    assert 0 < p[0] < 1 and 0 < p[3] < 1
