@@ -53,13 +53,14 @@ def main() -> None:
         n1 = len(p["f1"]["kpts"])
         size1 = torch.tensor([p["f1"]["size"]], dtype=torch.float32)
 
-        def enc(k):
+        def enc(k, rows=slice(None)):
+            """The keypoint encoding of image 1's points ``rows`` placed at ``k``."""
             with torch.no_grad():
                 x = normalize_keypoints(torch.from_numpy(k)[None], size1)
                 if model.cfg.encoder_scale_ori:  # the moved point keeps its size and orientation
                     x = torch.cat([x, keypoint_geometry(
-                        torch.from_numpy(p["f1"]["kscale"])[None],
-                        torch.from_numpy(p["f1"]["kori"])[None], size1)], -1)
+                        torch.from_numpy(p["f1"]["kscale"][rows])[None],
+                        torch.from_numpy(p["f1"]["kori"][rows])[None], size1)], -1)
                 return model.kenc(x)[0].numpy()
 
         e1 = enc(p["f1"]["kpts"])
@@ -77,7 +78,7 @@ def main() -> None:
             k1 = p["f1"]["kpts"].copy()
             k1[moved] += (d * np.stack([np.cos(ang), np.sin(ang)], 1)[moved]).astype(np.float32)
             m0d, s0d = match(p["f0"], dict(p["f1"], kpts=k1))
-            enc_moves[d] += list(np.linalg.norm(enc(k1[moved]) - e1[moved], axis=1))
+            enc_moves[d] += list(np.linalg.norm(enc(k1[moved], moved) - e1[moved], axis=1))
             for i in keep:
                 row = (float(s0[i]), float(s0d[i]) if m0d[i] == m0[i] else 0.0,
                        bool(m0d[i] == m0[i] and s0d[i] > args.threshold))

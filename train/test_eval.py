@@ -109,3 +109,24 @@ def test_holdout_clean_is_the_same_warps_with_the_training_noise(photos, monkeyp
     monkeypatch.setattr(E.D, "make_pair", no_pairs)
     again = E.holdout_set(3, 96, seed=7, clean=True)
     assert all(np.array_equal(a["f1"]["desc"], c["f1"]["desc"]) for a, c in zip(again, clean))
+
+
+def test_rescored_matcher_reuses_the_files_forward_and_keeps_its_threshold():
+    import rescore as R
+    calls = []
+
+    def base(f0, f1):
+        calls.append(1)
+        return np.array([1, -1, 0]), np.array([0.9, 0.0, 0.1], np.float32)
+    memo = E.memoised(E.Matcher(base, scored=True))
+    r = R.Rescorer(cols=[0], mu=[0.0], sd=[1.0], w=[1.0], b=0.0, threshold=0.3)
+    resc = E.rescored_matcher(memo, r, r.threshold)
+    f = {"kpts": np.zeros((3, 2), np.float32), "kscale": np.array([4.0, 5.0, 6.0]),
+         "kori": np.zeros(3)}
+    m0, s0 = memo(f, f)
+    m1, p = resc(f, f)
+    assert len(calls) == 1  # the rescored variant answered from the file's forward pass
+    assert resc.threshold == 0.3 and resc.scored
+    # match 0 (score 0.9) is rescored to sigmoid(logit 0.9) = 0.9; match 2 is below the floor
+    assert m1.tolist() == [1, -1, -1]
+    assert abs(p[0] - 0.9) < 1e-6 and p[2] == 0
