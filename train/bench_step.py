@@ -52,7 +52,7 @@ def main() -> None:
         sh = np.load(D.shard_path(args.cache, s))  # as made, whatever its seed
         if int(sh["meta"][1]) != args.n:
             raise SystemExit(f"{args.cache} holds n = {int(sh['meta'][1])} pairs, not {args.n}")
-        pairs += [{kk: sh[kk][j] for kk in D.ARRAY_KEYS} for j in range(D.SHARD)]
+        pairs += D.shard_pairs({k: sh[k] for k in sh.files})
     opt = torch.optim.Adam(model.parameters(), lr=0.0)
     variants = [("f32", 0, "log")] + [(amp, int(t), "scaling") for amp in ("f32", "bf16")
                                       for t in args.grad_iters.split(",")]

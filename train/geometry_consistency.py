@@ -156,6 +156,9 @@ def val_pairs(count: int, n: int) -> list[dict]:
     vs = 1 + D.VAL_SEED_OFFSET
     out = []
     for p in D.load_pairs(D.val_cache(n, vs, "unseen"), vs, n, count, D.val_photos("unseen")):
+        if "kscale0" not in p:
+            raise SystemExit("the validation shards predate SIFT sizes and orientations: delete "
+                             f"{D.val_cache(n, vs, 'unseen')} to regenerate them (same pairs)")
         p = diagnostics.real_part(p)
         out.append({f"f{j}": {"kpts": p[f"kpts{j}"].astype(np.float32),
                               "desc": p[f"desc{j}"].astype(np.float32),
@@ -252,6 +255,7 @@ def main() -> None:
             # the same fit in rescore.FEATURES' layout (logit, sizes, consensus errors)
             cols = [2, 3, 4, 7, 8]
             r_fit = R.fit(vf[:, cols], vf[:, 1], list(range(5)))
+            r_fit.consensus = args.consensus
             # its threshold: the lowest of eval.CURVE_GRID at which the rescored matches'
             # precision on the validation pairs (mean over pairs) reaches the network's at the
             # file's own calibrated threshold

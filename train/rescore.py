@@ -67,6 +67,8 @@ class Rescorer:
     w: list[float]
     b: float
     threshold: float = 0.5
+    consensus: float = CONSENSUS  # the features' consensus level, as fitted
+    floor: float = FLOOR  # the candidates' score floor, as fitted
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         z = ((x[:, self.cols] - np.array(self.mu)) / np.array(self.sd)) @ np.array(self.w) + self.b
@@ -110,13 +112,13 @@ def fit(x: np.ndarray, correct: np.ndarray, cols: list[int]) -> Rescorer:
 def rescore_pair(rescorer: Rescorer, m0: np.ndarray, s0: np.ndarray, f0: dict,
                  f1: dict) -> np.ndarray:
     """The rescored probability of each of image 0's matches (``m0`` >= 0 with score ``s0``
-    above FLOOR), 0 elsewhere; ``f0``/``f1`` carry ``kscale`` and ``kori``."""
+    above the rescorer's floor), 0 elsewhere; ``f0``/``f1`` carry ``kscale`` and ``kori``."""
     out = np.zeros(len(m0), np.float32)
-    i = np.nonzero((m0 >= 0) & (s0 > FLOOR))[0]
+    i = np.nonzero((m0 >= 0) & (s0 > rescorer.floor))[0]
     if len(i) == 0:
         return out
     j = m0[i]
     x = consistency_features(s0[i], f0["kscale"][i], f1["kscale"][j], f0["kori"][i],
-                             f1["kori"][j])
+                             f1["kori"][j], rescorer.consensus)
     out[i] = rescorer(x)
     return out
