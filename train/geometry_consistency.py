@@ -60,7 +60,8 @@ def rescore(feats: np.ndarray, even: np.ndarray, cols: list[int]) -> np.ndarray:
     in row order: the logit, correct."""
     out = np.zeros((len(feats), 2))
     for test_rows in (even, ~even):
-        out[test_rows, 0] = apply(fit(feats[~test_rows], cols), feats[test_rows], cols)
+        fitted = R.fit(feats[~test_rows], feats[~test_rows, 1], cols)
+        out[test_rows, 0] = fitted.logit(feats[test_rows])
         out[test_rows, 1] = feats[test_rows, 1]
     return out
 
@@ -242,8 +243,7 @@ def main() -> None:
             if cols is None:
                 prob = r[:, 0]
             else:
-                w = fit(vf, cols)
-                prob = 1 / (1 + np.exp(-apply(w, feats, cols)))
+                prob = R.fit(vf, vf[:, 1], cols)(feats)
             pr, rc = curves(prob, **curve_args)
             est, boot = operating_points(pr, rc, ratio_recall), bootstrap(pr, rc, ratio_recall)
             if base is None:
@@ -273,15 +273,6 @@ def main() -> None:
             with open(args.write_rescorer, "w") as fh:
                 fh.write(r_fit.dumps() + "\n")
             print(f"\nwrote {args.write_rescorer}: {r_fit.dumps()}")
-
-
-def fit(feats: np.ndarray, cols: list[int]) -> R.Rescorer:
-    """``rescore.fit`` of correctness on the columns ``cols`` of ``features``' layout."""
-    return R.fit(feats, feats[:, 1], cols)
-
-
-def apply(fitted: R.Rescorer, feats: np.ndarray, cols: list[int]) -> np.ndarray:
-    return fitted.logit(feats)
 
 
 def interval(est: float, boot: np.ndarray, signed: bool) -> str:

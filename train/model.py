@@ -474,15 +474,19 @@ class MaKeGNN(nn.Module):
                            " are missing from the input")
         return keypoint_geometry(data[f"kscale{i}"], data[f"kori{i}"], data[f"size{i}"])
 
-    def encode(self, kpts_n, desc, scores, geom=None):
-        """desc + MLP([x, y, (score), (log size, cos ori, sin ori)])."""
+    def encoder_input(self, kpts_n, scores=None, geom=None):
+        """The keypoint encoder's input: [x, y, (score), (log size, cos ori, sin ori)]."""
         x = kpts_n
         if self.cfg.encoder_scores:
             x = torch.cat([kpts_n, scores[..., None]], dim=-1)
         if self.cfg.encoder_scale_ori:
             x = torch.cat([x, geom.to(x.dtype)], dim=-1)
+        return x
+
+    def encode(self, kpts_n, desc, scores, geom=None):
+        """desc + MLP(``encoder_input``)."""
         desc = torch.nn.functional.normalize(desc, p=2.0, dim=-1, eps=1e-12)
-        return desc + self.kenc(x)
+        return desc + self.kenc(self.encoder_input(kpts_n, scores, geom))
 
     def forward(self, data: dict, ratio: float = DEFAULT_RATIO, k: int | None = None,
                 sinkhorn_iters: int = 100, threshold: float = DEFAULT_THRESHOLD,

@@ -24,7 +24,6 @@ import argparse
 import os
 import sys
 
-import cv2
 import numpy as np
 import torch
 
@@ -34,16 +33,6 @@ import eval as E  # noqa: E402
 
 BANDS = ["correct", "3-5 px", "5-30 px", ">= 30 px"]
 RESCORE_FLOOR = 0.2  # --rescore's candidates: the mutual matches above this score
-
-
-def sift_sizes(gray: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and SIFT sizes of `data.extract`'s keypoints, in its order (top n by response)."""
-    sift = cv2.SIFT_create(contrastThreshold=0.02)
-    kps = sift.detect(gray, None)
-    resp = np.array([k.response for k in kps], np.float32)
-    order = np.argsort(-resp, kind="stable")[:n]
-    pts = np.array([k.pt for k in kps], np.float32)[order]
-    return pts, np.array([k.size for k in kps], np.float32)[order]
 
 
 def label(g: int) -> str:
@@ -77,16 +66,12 @@ def main() -> None:
         match = E.nn_matcher(0.8 if args.method == "ratio" else None, args.method == "mnn")
         name = "NN + ratio test 0.8" if args.method == "ratio" else "mutual NN"
     pairs = E.holdout_set(400, args.n)[: args.pairs]
-    photos = D.holdout_photos()
     per_pair, labels, sizes = [], {}, {b: [] for b in BANDS}
     candidates = []  # --rescore: per pair (score, size0, size1, correct) of the matches above 0.2
     for i, p in enumerate(pairs):
         k0, k1, H = p["f0"]["kpts"], p["f1"]["kpts"], p["H"]
         m0, s0 = match(p["f0"], p["f1"])
-        raw = D.make_pair(photos, i, 100, args.n, pad=False, clean=False)  # holdout_set's pair i
-        q0, z0 = sift_sizes(raw["img0"], args.n)
-        q1, z1 = sift_sizes(raw["img1"], args.n)
-        assert np.allclose(q0, k0) and np.allclose(q1, k1), "keypoints differ from holdout_set's"
+        z0, z1 = p["f0"]["kscale"], p["f1"]["kscale"]  # SIFT sizes, kept with the warps
         if args.rescore:
             ci, cj, cerr = E.match_errors(k0, k1, H, m0)
             candidates.append(np.stack([s0[ci], z0[ci], z1[cj], cerr < D.MATCH_PX], 1))

@@ -56,12 +56,12 @@ def main() -> None:
         def enc(k, rows=slice(None)):
             """The keypoint encoding of image 1's points ``rows`` placed at ``k``."""
             with torch.no_grad():
-                x = normalize_keypoints(torch.from_numpy(k)[None], size1)
+                geom = None
                 if model.cfg.encoder_scale_ori:  # the moved point keeps its size and orientation
-                    x = torch.cat([x, keypoint_geometry(
-                        torch.from_numpy(p["f1"]["kscale"][rows])[None],
-                        torch.from_numpy(p["f1"]["kori"][rows])[None], size1)], -1)
-                return model.kenc(x)[0].numpy()
+                    geom = keypoint_geometry(torch.from_numpy(p["f1"]["kscale"][rows])[None],
+                                             torch.from_numpy(p["f1"]["kori"][rows])[None], size1)
+                x = normalize_keypoints(torch.from_numpy(k)[None], size1)
+                return model.kenc(model.encoder_input(x, geom=geom))[0].numpy()
 
         e1 = enc(p["f1"]["kpts"])
         enc_norm += list(np.linalg.norm(e1, axis=1))

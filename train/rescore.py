@@ -71,8 +71,7 @@ class Rescorer:
     floor: float = FLOOR  # the candidates' score floor, as fitted
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        z = ((x[:, self.cols] - np.array(self.mu)) / np.array(self.sd)) @ np.array(self.w) + self.b
-        return 1 / (1 + np.exp(-z))
+        return 1 / (1 + np.exp(-self.logit(x)))
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         return ((x[:, self.cols] - np.array(self.mu)) / np.array(self.sd)) @ np.array(self.w) \

@@ -518,7 +518,7 @@ def build_optimizer(model: torch.nn.Module, args) -> torch.optim.Optimizer:
         groups.setdefault(key, []).append(p)
     mult = {"base": 1.0, "qk": args.lr_qk_mult, "bin_score": args.lr_bin / args.lr,
             "proj_scale": args.lr_scale / args.lr, "attn_temp": args.lr_temp / args.lr,
-            "kenc_geo": getattr(args, "lr_geo", args.lr) / args.lr}
+            "kenc_geo": args.lr_geo / args.lr}
     return torch.optim.Adam([{"params": ps, "lr_mult": mult[k], "name": k}
                              for k, ps in sorted(groups.items())], lr=args.lr)
 
