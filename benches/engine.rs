@@ -243,6 +243,7 @@ fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
                 keypoints: &p[s].0,
                 descriptors: &d[s],
                 scores: Some(&p[s].2),
+                geometry: None,
                 width: 640.0,
                 height: 480.0,
             };
@@ -289,6 +290,7 @@ fn descriptor_kinds(path: &str, sizes: &[usize], reps: usize, md: &mut String) {
             keypoints: &f[s].0,
             descriptors: &f[s].1,
             scores: Some(&f[s].2),
+            geometry: None,
             width: f[s].3,
             height: f[s].4,
         };
@@ -444,6 +446,7 @@ fn main() {
                     keypoints: &p[s].0,
                     descriptors: &p[s].1,
                     scores: Some(&p[s].2),
+                    geometry: None,
                     width: 640.0,
                     height: 480.0,
                 };

@@ -178,6 +178,7 @@ pub fn image_f32(
         height,
         descriptors: Some(proto::image::Descriptors::F32Le(bytes)),
         scores: scores.map(<[f32]>::to_vec).unwrap_or_default(),
+        ..Default::default()
     }
 }
 
@@ -199,5 +200,16 @@ pub fn image_f16(
         height,
         descriptors: Some(proto::image::Descriptors::F16Le(bytes)),
         scores: scores.map(<[f32]>::to_vec).unwrap_or_default(),
+        ..Default::default()
+    }
+}
+
+/// `img` with each keypoint's SIFT size (diameter, px, as OpenCV's `KeyPoint.size`) and
+/// orientation (radians), the inputs of the weights file's geometric-consistency rescoring.
+pub fn with_geometry(img: proto::Image, sizes: &[f32], orientations: &[f32]) -> proto::Image {
+    proto::Image {
+        sizes: sizes.to_vec(),
+        orientations: orientations.to_vec(),
+        ..img
     }
 }

@@ -475,6 +475,7 @@ fn write_seed_corpus() {
                     sinkhorn_tolerance: None,
                     prune_threshold: (o.prune_threshold > 0.0).then_some(o.prune_threshold),
                     exit_confidence: (o.exit_confidence > 0.0).then_some(o.exit_confidence),
+                    rescore: None,
                 }),
             };
             let path = dir.join(format!("{}.pb", req.id));

@@ -5,7 +5,7 @@
 mod common;
 
 use common::{load_model, Cases};
-use makegnn::engine::{MatchOptions, MatchOutput, Model, Never, SinkhornKind, Workspace};
+use makegnn::engine::{Geometry, MatchOptions, MatchOutput, Model, Never, SinkhornKind, Workspace};
 
 fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     assert_eq!(got.len(), want.len());
@@ -296,5 +296,80 @@ fn bit_identical_across_thread_counts() {
             );
             assert_eq!(o.sampled, outs[0].sampled, "{case}");
         }
+    }
+}
+
+/// Geometric-consistency rescoring: whole forwards with SIFT geometry against the reference's
+/// network matches rescored by train/rescore.py, and the stage alone on chosen inputs.
+#[test]
+fn rescoring_matches_reference() {
+    let name = "tiny_makegnn_rescored";
+    let model = load_model(name);
+    let cases = Cases::load(name);
+    let r = model.rescorer().expect("the fixture carries a rescorer");
+    assert!(cases.names.len() >= 2);
+    for case in &cases.names {
+        let (i0, i1) = (cases.input(case, 0), cases.input(case, 1));
+        let (a, b) = (i0.as_input(), i1.as_input());
+        let mut opts = model.default_options();
+        opts.sinkhorn_tol = 0.0;
+        let t = cases.f32s(&format!("{case}.opt.threshold"))[0];
+        if t != r.threshold() {
+            (opts.threshold, opts.rescored_threshold) = (t, t);
+        }
+        assert!(model.rescoring(&a, &b, &opts).unwrap());
+        let out = model
+            .forward(&mut Workspace::default(), &a, &b, &opts)
+            .unwrap();
+        assert!(out.rescored, "{case}");
+        let want = |k: &str| -> Vec<i32> {
+            cases
+                .i64s(&format!("{case}.out.{k}"))
+                .iter()
+                .map(|&v| v as i32)
+                .collect()
+        };
+        assert_eq!(out.matches0, want("matches0"), "{case}: matches0");
+        assert_eq!(out.matches1, want("matches1"), "{case}: matches1");
+        assert!(out.matches0.iter().any(|&j| j >= 0), "{case}: nothing kept");
+        for (got, key) in [(&out.scores0, "mscores0"), (&out.scores1, "mscores1")] {
+            let e = max_abs(got, &cases.f32s(&format!("{case}.out.{key}")));
+            assert!(e < 1e-5, "{case}: {key} off by {e}");
+        }
+        // Turned off, the same pair gets the network's matches at its own threshold.
+        opts.rescore = Some(false);
+        let plain = model
+            .forward(&mut Workspace::default(), &a, &b, &opts)
+            .unwrap();
+        assert!(!plain.rescored);
+        assert_ne!(plain.scores0, out.scores0, "{case}");
+    }
+    let stages = cases.list("stages");
+    assert!(stages.len() >= 5);
+    for case in &stages {
+        let g = |k: &str| cases.f32s(&format!("stage.{case}.{k}"));
+        let m0: Vec<i32> = cases
+            .i64s(&format!("stage.{case}.matches0"))
+            .iter()
+            .map(|&v| v as i32)
+            .collect();
+        let (z0, o0, z1, o1) = (g("sizes0"), g("oris0"), g("sizes1"), g("oris1"));
+        let geometry = [
+            Geometry {
+                sizes: &z0,
+                orientations: &o0,
+            },
+            Geometry {
+                sizes: &z1,
+                orientations: &o1,
+            },
+        ];
+        let mut p = Vec::new();
+        r.rescore(&m0, &g("scores0"), geometry, &mut p);
+        let want = g("p");
+        let e = max_abs(&p, &want);
+        assert!(e < 1e-6, "stage {case}: off by {e}");
+        let exact = p.iter().zip(&want).filter(|(a, b)| a == b).count();
+        eprintln!("stage {case}: {exact} of {} bit-identical", p.len());
     }
 }

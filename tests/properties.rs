@@ -40,6 +40,7 @@ fn run(a: &Image, b: &Image, opts: &MatchOptions) -> MatchOutput {
             keypoints: &x.kpts,
             descriptors: &x.desc,
             scores: None,
+            geometry: None,
             width: 640.0,
             height: 480.0,
         }

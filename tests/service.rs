@@ -9,7 +9,8 @@ mod common;
 mod server;
 
 use common::{load_model, Cases};
-use makegnn::client::{image_f32, proto, Client};
+use makegnn::client::{image_f32, proto, with_geometry, Client};
+use makegnn::engine::{ImageInput, Workspace};
 use server::*;
 use std::collections::HashMap;
 use std::time::Duration;
@@ -660,4 +661,160 @@ async fn lone_pairs_spread_over_the_cores_bit_for_bit() {
         );
         t.server.shutdown().await;
     }
+}
+
+/// SIFT sizes and orientations over gRPC: a weights file with a rescorer rescores the pairs that
+/// carry them, bit for bit as the engine does; bad geometry is INVALID_ARGUMENT naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn geometry_rescores_pairs_that_carry_it() {
+    const RESCORED: &str = "tiny_makegnn_rescored";
+    let mut cfg = test_config();
+    cfg.metrics_addr = None;
+    let t = TestServer::start_model(cfg.clone(), RESCORED).await;
+    let cases = Cases::load(RESCORED);
+    let mut c = t.client().await;
+    let info = c.model_info().await.unwrap();
+    assert!(info.rescorer);
+    let rescorer = t.model.rescorer().expect("fixture rescorer");
+    assert_eq!(info.default_rescored_threshold, rescorer.threshold());
+    let image = |im: &common::CaseImage, geometry: bool| {
+        let img = image_f32(&im.keypoints, &im.descriptors, Some(&im.scores), im.width, im.height);
+        match (&im.geometry, geometry) {
+            (Some((s, o)), true) => with_geometry(img, s, o),
+            _ => img,
+        }
+    };
+    for name in &cases.names {
+        let imgs = [cases.input(name, 0), cases.input(name, 1)];
+        for (geometry, rescore) in [(true, None), (true, Some(false)), (false, None)] {
+            let mut opts = t.model.default_options();
+            opts.rescore = rescore;
+            let (a, b) = (imgs[0].as_input(), imgs[1].as_input());
+            let (a, b) = if geometry {
+                (a, b)
+            } else {
+                (
+                    ImageInput { geometry: None, ..a },
+                    ImageInput { geometry: None, ..b },
+                )
+            };
+            let want = t
+                .model
+                .forward(&mut Workspace::default(), &a, &b, &opts)
+                .unwrap();
+            assert_eq!(want.rescored, geometry && rescore.is_none());
+            let r = c
+                .match_pair(proto::MatchRequest {
+                    id: name.clone(),
+                    image0: Some(image(&imgs[0], geometry)),
+                    image1: Some(image(&imgs[1], geometry)),
+                    options: Some(proto::MatchOptions {
+                        rescore,
+                        ..Default::default()
+                    }),
+                })
+                .await
+                .expect("match ok");
+            assert_same(&format!("{name} {geometry} {rescore:?}"), &r, &want);
+        }
+    }
+    // Bad geometry, and rescoring required where it cannot run.
+    let base = || image(&cases.input(&cases.names[0], 0), true);
+    let n = base().keypoints.len() / 2;
+    let req = |a: proto::Image, rescore: Option<bool>| proto::MatchRequest {
+        id: "bad".into(),
+        image0: Some(a),
+        image1: Some(base()),
+        options: Some(proto::MatchOptions {
+            rescore,
+            ..Default::default()
+        }),
+    };
+    let mut zero = base().sizes;
+    zero[3] = 0.0;
+    let mut nan = base().orientations;
+    nan[1] = f32::NAN;
+    let bad = [
+        (
+            "image0.orientations",
+            req(
+                proto::Image {
+                    orientations: vec![],
+                    ..base()
+                },
+                None,
+            ),
+        ),
+        (
+            "image0.sizes",
+            req(
+                proto::Image {
+                    sizes: vec![],
+                    ..base()
+                },
+                None,
+            ),
+        ),
+        (
+            "image0.sizes",
+            req(
+                proto::Image {
+                    sizes: zero,
+                    ..base()
+                },
+                None,
+            ),
+        ),
+        (
+            "image0.orientations",
+            req(
+                proto::Image {
+                    orientations: nan,
+                    ..base()
+                },
+                None,
+            ),
+        ),
+        (
+            "image0.sizes",
+            req(
+                proto::Image {
+                    sizes: vec![2.0; n - 1],
+                    orientations: vec![0.0; n - 1],
+                    ..base()
+                },
+                None,
+            ),
+        ),
+        (
+            "options.rescore",
+            req(
+                proto::Image {
+                    sizes: vec![],
+                    orientations: vec![],
+                    ..base()
+                },
+                Some(true),
+            ),
+        ),
+    ];
+    for (field, r) in bad {
+        let e = c.match_pair(r).await.expect_err(field);
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(
+            e.message().starts_with(&format!("invalid {field}:")),
+            "{field}: {}",
+            e.message()
+        );
+    }
+    // A file without a rescorer ignores geometry, and refuses to require rescoring.
+    let plain = TestServer::start_model(cfg, MODEL).await;
+    let mut p = plain.client().await;
+    assert!(!p.model_info().await.unwrap().rescorer);
+    let r = p.match_pair(req(base(), None)).await.unwrap();
+    assert!(!r.rescored);
+    let e = p.match_pair(req(base(), Some(true))).await.unwrap_err();
+    assert!(e.message().starts_with("invalid options.rescore:"), "{e:?}");
+    t.server.shutdown().await;
+    plain.server.shutdown().await;
 }

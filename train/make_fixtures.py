@@ -6,7 +6,11 @@ Writes, for a small random MaKeGNN model, a small random SuperGlue-config model,
 MaKeGNN model with a sharp final projection (scores far beyond the scaling-form Sinkhorn's f32
 range, as signed descriptors under a well-trained projection give: the engine's log-domain path):
   <name>.safetensors        the weights, in the engine's format (docs/weights.md)
-  <name>_cases.safetensors  inputs, options and every intermediate the Rust tests compare.
+  <name>_cases.safetensors  inputs, options and every intermediate the Rust tests compare;
+and, for the geometric-consistency rescoring (rescore.py), the small MaKeGNN model again with a
+rescorer in its metadata (tiny_makegnn_rescored) and its cases: whole forwards with SIFT sizes and
+orientations, and the rescoring stage alone on chosen inputs (the circle's seam, orientations of
+any turn, no consensus, exact ties).
 With --check it regenerates into a temporary folder and fails if any committed tensor differs
 (the CI guard that the Rust engine is tested against what the reference computes today): floats
 within 1e-5 of their largest magnitude, integers exactly, except the sharp model's matches and
@@ -22,12 +26,14 @@ import os
 import sys
 import tempfile
 
+import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
 from export import save_model
 import model as M
+import rescore as R
 from model import Config, MaKeGNN
 
 torch.use_deterministic_algorithms(True)
@@ -223,6 +229,112 @@ def generate(outdir: str, with_large: bool = True) -> None:
             print(f"{mname}/{cname}: M={m} N={n} matches={nm}{act}", file=sys.stderr)
         save_file(tensors, os.path.join(outdir, f"{mname}_cases.safetensors"),
                   metadata={"cases": json.dumps(names)})
+        if mname == "tiny_makegnn":
+            rescored_fixtures(model, outdir)
+
+
+# The fixtures' rescorer: every feature, weights of realistic signs, a floor below the model's
+# default threshold, so that some candidates are kept and some dropped.
+FIXTURE_RESCORER = R.Rescorer(cols=[0, 1, 2, 3, 4], mu=[0.5, 2.0, 2.0, 0.3, 0.3],
+                              sd=[2.0, 0.9, 0.9, 0.6, 0.4], w=[1.5, -0.3, -0.2, -0.6, -0.8],
+                              b=0.8, threshold=0.45, consensus=0.3, floor=0.05)
+RESCORE_PAIRS = [("pair_basic", 90, 80, {}), ("pair_unequal", 150, 60, {"threshold": 0.3})]
+
+
+def geometry(gen: torch.Generator, n: int, turn: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sizes (log-normal around 6 px) and orientations in [0, 2 pi) + ``turn`` turns."""
+    size = (6.0 * torch.exp(0.6 * torch.randn(n, generator=gen))).float()
+    ori = (2 * torch.pi * (torch.rand(n, generator=gen) + turn)).float()
+    return size, ori
+
+
+def rescored_fixtures(model: MaKeGNN, outdir: str) -> None:
+    """tiny_makegnn_rescored(.safetensors, _cases.safetensors): whole forwards (the network's
+    candidates above the floor, rescored, kept above the threshold: the request's, else the
+    rescorer's) and stage-only cases (``stage.*``: rescore_pair on given matches and scores)."""
+    r = FIXTURE_RESCORER
+    name = "tiny_makegnn_rescored"
+    save_model(model, os.path.join(outdir, f"{name}.safetensors"), name=name, version="test",
+               extra={"rescorer": r.dumps()})
+    tensors: dict[str, torch.Tensor] = {}
+    names = []
+    for ci, (cname, m, n, opts) in enumerate(RESCORE_PAIRS):
+        gen = torch.Generator().manual_seed(500 + ci)
+        pair = make_pair(gen, m, n, model.cfg.descriptor_dim)
+        (z0, o0), (z1, o1) = geometry(gen, m), geometry(gen, n, turn=-0.5)
+        out = run_case(model, pair, {"threshold": r.floor})
+        m0, s0 = out["matches0"][0].numpy(), out["mscores0"][0].numpy()
+        p = R.rescore_pair(r, m0, s0, {"kscale": z0.numpy(), "kori": o0.numpy()},
+                           {"kscale": z1.numpy(), "kori": o1.numpy()})
+        t = torch.tensor(opts.get("threshold", r.threshold), dtype=torch.float32).numpy()
+        keep = torch.from_numpy(p > t)
+        f0 = torch.from_numpy(np.where(p > t, m0, -1))
+        f1 = torch.full((n,), -1, dtype=torch.int64)
+        g1 = torch.zeros(n)
+        f1[f0[keep]] = torch.nonzero(keep).flatten()
+        g1[f0[keep]] = torch.from_numpy(p)[keep]
+        inputs = pair | {"sizes0": z0, "sizes1": z1, "oris0": o0, "oris1": o1}
+        tensors |= {f"{cname}.in.{k}": v.contiguous() for k, v in inputs.items()}
+        tensors |= {f"{cname}.out.matches0": f0,
+                    f"{cname}.out.matches1": f1,
+                    f"{cname}.out.mscores0": torch.from_numpy(np.where(p > t, p, 0).astype(np.float32)),
+                    f"{cname}.out.mscores1": g1,
+                    f"{cname}.opt.threshold": torch.tensor([float(t)])}
+        names.append(cname)
+        print(f"{name}/{cname}: M={m} N={n} candidates={int((p > 0).sum())} kept={int(keep.sum())}",
+              file=sys.stderr)
+    for cname, m0, s0, g0, g1 in stage_cases():
+        p = R.rescore_pair(r, m0, s0, {"kscale": g0[0], "kori": g0[1]},
+                           {"kscale": g1[0], "kori": g1[1]})
+        tensors |= {f"stage.{cname}.matches0": torch.from_numpy(m0.astype(np.int64)),
+                    f"stage.{cname}.scores0": torch.from_numpy(s0),
+                    f"stage.{cname}.sizes0": torch.from_numpy(g0[0]),
+                    f"stage.{cname}.oris0": torch.from_numpy(g0[1]),
+                    f"stage.{cname}.sizes1": torch.from_numpy(g1[0]),
+                    f"stage.{cname}.oris1": torch.from_numpy(g1[1]),
+                    f"stage.{cname}.p": torch.from_numpy(p)}
+        print(f"{name}/stage.{cname}: candidates={int((p > 0).sum())} above threshold="
+              f"{int((p > r.threshold).sum())}", file=sys.stderr)
+    save_file(tensors, os.path.join(outdir, f"{name}_cases.safetensors"),
+              metadata={"cases": json.dumps(names),
+                        "stages": json.dumps([c[0] for c in stage_cases()])})
+
+
+def stage_cases():
+    """(name, matches0, scores0, (sizes0, oris0), (sizes1, oris1)) for the stage alone."""
+    rng = np.random.default_rng(7)
+    f32 = np.float32
+
+    def pair(m, n, rot, noise, turn0=0.0, turn1=0.0, outliers=0.2):
+        m0 = np.where(rng.uniform(size=m) < 0.7, rng.integers(0, n, m), -1)
+        m0[m0 >= 0] = rng.permutation(n)[:int((m0 >= 0).sum())]
+        s0 = np.where(m0 >= 0, rng.uniform(0, 1, m), 0).astype(f32)
+        z0 = (6 * np.exp(0.6 * rng.normal(size=m))).astype(f32)
+        o0 = (2 * np.pi * (rng.uniform(size=m) + turn0)).astype(f32)
+        z1 = (6 * np.exp(0.6 * rng.normal(size=n))).astype(f32)
+        o1 = (2 * np.pi * (rng.uniform(size=n) + turn1)).astype(f32)
+        i = np.nonzero(m0 >= 0)[0]
+        good = rng.uniform(size=len(i)) > outliers
+        z1[m0[i[good]]] = (z0[i[good]] * 1.4 * np.exp(0.1 * rng.normal(size=good.sum()))).astype(f32)
+        o1[m0[i[good]]] = (o0[i[good]] + rot + noise * rng.normal(size=good.sum())
+                           + 2 * np.pi * (turn1 - turn0)).astype(f32)
+        return m0, s0, (z0, o0), (z1, o1)
+
+    yield ("consistent",) + pair(300, 250, 1.0, 0.1)
+    yield ("seam",) + pair(200, 200, np.pi - 0.02, 0.1)
+    yield ("turns",) + pair(150, 180, -2.0, 0.2, turn0=-1.5, turn1=2.0)
+    m0, s0, g0, g1 = pair(80, 90, 0.5, 0.1)
+    yield ("no_consensus", m0, (s0 * 0.25).astype(f32), g0, g1)
+    yield ("none", np.full(40, -1), np.zeros(40, f32), (g0[0][:40], g0[1][:40]),
+           (g1[0][:50], g1[1][:50]))
+    # exact ties: orientation differences of two values only, an even number of each
+    m0, s0, (z0, o0), (z1, o1) = pair(60, 60, 0.0, 0.0, outliers=0.0)
+    i = np.nonzero(m0 >= 0)[0]
+    if len(i) % 2:
+        m0[i[-1]], i = -1, i[:-1]
+    o0[i] = 1.0
+    o1[m0[i]] = np.where(np.arange(len(i)) % 2 == 0, 1.5, 2.5).astype(f32)
+    yield ("ties", m0, np.maximum(s0, 0.6).astype(f32) * (m0 >= 0), (z0, o0), (z1, o1))
 
 
 # Models whose final projection is sharp enough that the reference's own plan has near-ties: the

@@ -1,5 +1,6 @@
-"""Geometric-consistency rescoring of a model's matches (an experiment of the reference; the Rust
-engine does not run it, and no shipped file carries one).
+"""Geometric-consistency rescoring of a model's matches: the reference of the Rust engine's
+rescoring stage (src/engine/rescore.rs), whose parameters travel in a weights file's `rescorer`
+metadata entry (``Rescorer.dumps``).
 
 Under a homography, or any view change that is locally a similarity, the SIFT orientation of a
 true correspondence turns by the local rotation and its size grows by the local scale. A pair's
@@ -28,16 +29,18 @@ FEATURES = ["logit", "log2_size0", "log2_size1", "orientation_error", "scale_err
 
 
 def wrap(a: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.angle(np.exp(1j * np.asarray(a, np.float64)))
+    """Angles in (-2 pi, 2 pi] to (-pi, pi] (one turn added or taken away, as the engine does)."""
+    a = np.asarray(a, np.float64)
+    return np.where(a > np.pi, a - 2 * np.pi, np.where(a <= -np.pi, a + 2 * np.pi, a))
 
 
 def circular_median(a: np.ndarray) -> float:
-    """The angle of ``a`` minimising the sum of wrapped absolute differences to all of them (the
-    first such one in order); 0 for an empty set."""
+    """The angle of ``a`` (each in (-pi, pi]) minimising the sum of wrapped absolute differences
+    to all of them (the first such one in order); 0 for an empty set. Each sum runs in index
+    order (a cumulative sum, not numpy's pairwise one), so the engine breaks ties alike."""
     if len(a) == 0:
         return 0.0
-    cost = np.abs(wrap(a[:, None] - a[None, :])).sum(1)
+    cost = np.cumsum(np.abs(wrap(a[:, None] - a[None, :])), axis=1)[:, -1]
     return float(a[int(np.argmin(cost))])
 
 
@@ -45,10 +48,13 @@ def consistency_features(score: np.ndarray, size0: np.ndarray, size1: np.ndarray
                          ori0: np.ndarray, ori1: np.ndarray,
                          consensus: float = CONSENSUS) -> np.ndarray:
     """(m, 5) ``FEATURES`` of a pair's m matches: their scores, and the SIFT sizes (px) and
-    orientations (radians) of their two keypoints."""
+    orientations (radians; taken modulo 2 pi first) of their two keypoints. All in float64."""
     score = np.asarray(score, np.float64)
-    d_ori = wrap(np.asarray(ori1, np.float64) - np.asarray(ori0, np.float64))
-    d_scale = np.log2(np.asarray(size1, np.float64) / np.asarray(size0, np.float64))
+    size0, size1 = np.asarray(size0, np.float64), np.asarray(size1, np.float64)
+    turn = 2 * np.pi
+    d_ori = wrap(np.mod(np.asarray(ori1, np.float64), turn)
+                 - np.mod(np.asarray(ori0, np.float64), turn))
+    d_scale = np.log2(size1 / size0)
     strong = score > consensus
     c_ori = circular_median(d_ori[strong])
     c_scale = float(np.median(d_scale[strong])) if strong.any() else 0.0
@@ -74,8 +80,11 @@ class Rescorer:
         return 1 / (1 + np.exp(-self.logit(x)))
 
     def logit(self, x: np.ndarray) -> np.ndarray:
-        return ((x[:, self.cols] - np.array(self.mu)) / np.array(self.sd)) @ np.array(self.w) \
-            + self.b
+        """The logistic's argument, summed column by column in order (as the engine does)."""
+        z = np.zeros(len(x), np.float64)
+        for c, mu, sd, w in zip(self.cols, self.mu, self.sd, self.w):
+            z = z + (x[:, c] - mu) / sd * w
+        return z + self.b
 
     def dumps(self) -> str:
         return json.dumps(asdict(self) | {"features": [FEATURES[c] for c in self.cols]})

@@ -53,6 +53,7 @@ impl Image {
             keypoints: &self.keypoints,
             descriptors: &self.descriptors,
             scores: self.scores.as_deref(),
+            geometry: None,
             width: self.width,
             height: self.height,
         }

@@ -134,6 +134,13 @@ pub struct MatchOptions {
     /// share of the (active) points is confidently assigned (docs/model.md "Early exit"); 0 (the
     /// default, or the weights file's `exit_confidence`) runs every layer.
     pub exit_confidence: f32,
+    /// Geometric-consistency rescoring: `None` (the default) rescores whenever the weights file
+    /// carries a rescorer and both images carry sizes and orientations; `Some(false)` never;
+    /// `Some(true)` requires it (`Model::rescoring`).
+    pub rescore: Option<bool>,
+    /// The threshold on the rescored probability when a pair is rescored (`threshold` applies
+    /// otherwise): the weights file's rescorer's calibrated one by default.
+    pub rescored_threshold: f32,
 }
 
 /// Early exit: a point is confident when one entry of its row (image A) or column (image B) of
@@ -162,6 +169,8 @@ impl Default for MatchOptions {
             keep_intermediates: false,
             prune_threshold: 0.0,
             exit_confidence: 0.0,
+            rescore: None,
+            rescored_threshold: 0.2,
         }
     }
 }

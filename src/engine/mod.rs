@@ -1,8 +1,10 @@
 //! The MaKeGNN CPU engine: pure, synchronous math (no async runtime, no transport types).
 //!
 //! One module per model stage, in forward order: [`encoder`], [`ica`] (built on [`attention`]),
-//! [`bcas`] (matchability prediction and sampling), [`mkaca`], [`matching`] (Sinkhorn). The
-//! forward pass follows `docs/model.md`; `train/model.py` is its reference.
+//! [`bcas`] (matchability prediction and sampling), [`mkaca`], [`matching`] (Sinkhorn), then,
+//! for a weights file that carries one and images that carry SIFT geometry, [`rescore`]
+//! (geometric-consistency rescoring). The forward pass follows `docs/model.md`;
+//! `train/model.py` and `train/rescore.py` are its reference.
 //!
 //! Threading: every parallel loop splits work into chunks fixed by the problem size and runs on
 //! the *current* rayon pool, so outputs are bit-identical for any thread count. Callers choose
@@ -22,6 +24,7 @@ pub(crate) mod linalg;
 pub(crate) mod matching;
 pub(crate) mod mkaca;
 pub(crate) mod nn;
+pub(crate) mod rescore;
 pub(crate) mod rng;
 pub(crate) mod simd;
 pub(crate) mod weights;
@@ -33,6 +36,7 @@ pub use config::{
 pub use error::{EngineError, WeightsError};
 pub use interrupt::{Interrupt, Never};
 pub use matching::SinkhornKind;
+pub use rescore::{Geometry, Rescorer};
 pub use rng::{mix64, Rng};
 pub use weights::{random_weights, ModelInfo};
 
@@ -49,11 +53,14 @@ use std::time::{Duration, Instant};
 pub const MAX_SINKHORN_ITERATIONS: usize = 10_000;
 
 /// One image's input. Slices are row-major: `keypoints` n x 2 (x, y pixels), `descriptors` n x D.
+/// `geometry`, each keypoint's SIFT size and orientation, is optional: the rescoring stage reads
+/// it, the network does not.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageInput<'a> {
     pub keypoints: &'a [f32],
     pub descriptors: &'a [f32],
     pub scores: Option<&'a [f32]>,
+    pub geometry: Option<Geometry<'a>>,
     pub width: f32,
     pub height: f32,
 }
@@ -110,6 +117,8 @@ pub struct MatchOutput {
     pub sinkhorn_log_domain: bool,
     /// BCAS + MKACA layers run: all of them, or fewer after an early exit.
     pub layers_run: usize,
+    /// Whether the scores are the rescoring stage's (else the optimal matching's).
+    pub rescored: bool,
 }
 
 /// Reusable memory for forwards. Buffers grow to the largest request seen and are then reused,
@@ -141,6 +150,7 @@ pub struct Workspace {
     mk: MkacaBufs,
     sample: SampleBufs,
     sink: SinkBufs,
+    rescored: Vec<f32>,
 }
 
 /// A loaded model: folded weights, ready to run. `Sync`: share one across workers.
@@ -154,6 +164,7 @@ pub struct Model {
     bcas: Vec<Predictor>,
     mkaca: Vec<MkacaLayer>,
     matcher: Matcher,
+    rescorer: Option<Rescorer>,
 }
 
 impl Model {
@@ -169,7 +180,15 @@ impl Model {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightsError> {
         let (cfg, info, mut t) = weights::parse(bytes)?;
-        let defaults = MatchOptions::from_metadata(&info.metadata)?;
+        let mut defaults = MatchOptions::from_metadata(&info.metadata)?;
+        let rescorer = info
+            .metadata
+            .get("rescorer")
+            .map(|j| Rescorer::from_json(j))
+            .transpose()?;
+        if let Some(r) = &rescorer {
+            defaults.rescored_threshold = r.threshold();
+        }
         let (dim, heads) = (cfg.descriptor_dim, cfg.heads);
         let encoder = Encoder::load(&mut t, dim, &cfg.encoder_channels, cfg.encoder_scores)?;
         let ica = (0..cfg.ica_layers)
@@ -192,6 +211,7 @@ impl Model {
             bcas,
             mkaca,
             matcher,
+            rescorer,
         })
     }
 
@@ -203,8 +223,13 @@ impl Model {
         &self.info
     }
 
+    /// The weights file's rescoring stage, if it carries one.
+    pub fn rescorer(&self) -> Option<&Rescorer> {
+        self.rescorer.as_ref()
+    }
+
     /// The options a request starts from: `MatchOptions::default()` with the weights file's
-    /// calibrated `match_threshold`, if it has one.
+    /// calibrated `match_threshold` and its rescorer's threshold, if it has them.
     pub fn default_options(&self) -> MatchOptions {
         self.defaults.clone()
     }
@@ -256,6 +281,25 @@ impl Model {
                 ));
             }
         }
+        if let Some(g) = img.geometry {
+            for (key, v) in [("sizes", g.sizes), ("orientations", g.orientations)] {
+                if v.len() != n {
+                    return Err(EngineError::invalid(
+                        f(key),
+                        format!("{} values for {n} keypoints", v.len()),
+                    ));
+                }
+                if let Some(i) = v.iter().position(|v| !v.is_finite()) {
+                    return Err(EngineError::invalid(f(key), format!("value {i} is not finite")));
+                }
+            }
+            if let Some(i) = g.sizes.iter().position(|&v| v <= 0.0) {
+                return Err(EngineError::invalid(
+                    f("sizes"),
+                    format!("size {i} is {}; sizes must be positive", g.sizes[i]),
+                ));
+            }
+        }
         for (i, p) in img.keypoints.chunks_exact(2).enumerate() {
             if !(p[0].is_finite() && p[1].is_finite()) {
                 return Err(EngineError::invalid(
@@ -284,7 +328,9 @@ impl Model {
 
     /// Check the options.
     pub fn validate_options(&self, o: &MatchOptions) -> Result<(), EngineError> {
-        if !MatchOptions::valid_threshold(o.threshold) {
+        if !(MatchOptions::valid_threshold(o.threshold)
+            && MatchOptions::valid_threshold(o.rescored_threshold))
+        {
             return Err(EngineError::invalid(
                 "options.threshold",
                 "must lie in [0, 1]",
@@ -324,6 +370,27 @@ impl Model {
             ));
         }
         Ok(())
+    }
+
+    /// Whether a pair gets rescored: the file carries a rescorer, both images carry geometry and
+    /// `opts.rescore` does not turn it off. `opts.rescore == Some(true)` without the file's
+    /// rescorer or either image's geometry is an invalid request.
+    pub fn rescoring(
+        &self,
+        a: &ImageInput,
+        b: &ImageInput,
+        opts: &MatchOptions,
+    ) -> Result<bool, EngineError> {
+        let available = self.rescorer.is_some() && a.geometry.is_some() && b.geometry.is_some();
+        if opts.rescore == Some(true) && !available {
+            let why = if self.rescorer.is_none() {
+                "this weights file carries no rescorer (ModelInfo.rescorer)"
+            } else {
+                "rescoring needs sizes and orientations of both images"
+            };
+            return Err(EngineError::invalid("options.rescore", why));
+        }
+        Ok(available && opts.rescore != Some(false))
     }
 
     /// Multiply-adds x 2 of one forward (attention, projections, MLPs, Sinkhorn).
@@ -421,11 +488,12 @@ impl Model {
         self.validate_image("image0", a)?;
         self.validate_image("image1", b)?;
         self.validate_options(opts)?;
+        self.rescoring(a, b, opts)?;
         self.forward_unchecked(ws, a, b, opts, SinkhornKind::Scaling, stop)
     }
 
     /// Forward with a chosen Sinkhorn implementation (inputs already validated). The only error
-    /// is [`EngineError::Interrupted`].
+    /// is [`EngineError::Interrupted`]. Rescores where [`Model::rescoring`] allows it.
     pub fn forward_unchecked(
         &self,
         ws: &mut Workspace,
@@ -444,7 +512,27 @@ impl Model {
         };
         let (m, n) = (a.len(), b.len());
         let dim = self.cfg.descriptor_dim;
-        let mut out = MatchOutput::default();
+        // With rescoring, the optimal matching hands over its candidates (mutual matches above
+        // the rescorer's floor) and the request's threshold applies to the rescored probability.
+        let rescorer = match (&self.rescorer, a.geometry, b.geometry) {
+            (Some(r), Some(g0), Some(g1)) if opts.rescore != Some(false) => Some((r, [g0, g1])),
+            _ => None,
+        };
+        let net_opts;
+        let opts = match rescorer {
+            Some((r, _)) => {
+                net_opts = MatchOptions {
+                    threshold: r.floor(),
+                    ..opts.clone()
+                };
+                &net_opts
+            }
+            None => opts,
+        };
+        let mut out = MatchOutput {
+            rescored: rescorer.is_some(),
+            ..MatchOutput::default()
+        };
         if m == 0 || n == 0 {
             out.matches0 = vec![-1; m];
             out.matches1 = vec![-1; n];
@@ -643,6 +731,27 @@ impl Model {
         } else {
             out.matchability0 = ws.gamma[0][..m].to_vec();
             out.matchability1 = ws.gamma[1][..n].to_vec();
+        }
+        if let Some((r, g)) = rescorer {
+            let start = Instant::now();
+            r.rescore(&asg.matches0, &asg.scores0, g, &mut ws.rescored);
+            let threshold = opts.rescored_threshold;
+            asg.scores1.iter_mut().for_each(|v| *v = 0.0);
+            asg.matches1.iter_mut().for_each(|v| *v = -1);
+            for (i, &p) in ws.rescored.iter().enumerate() {
+                match usize::try_from(asg.matches0[i]) {
+                    Ok(j) if p > threshold => {
+                        asg.scores0[i] = p;
+                        asg.matches1[j] = i as i32;
+                        asg.scores1[j] = p;
+                    }
+                    _ => {
+                        asg.matches0[i] = -1;
+                        asg.scores0[i] = 0.0;
+                    }
+                }
+            }
+            out.times.matching += start.elapsed();
         }
         out.matches0 = std::mem::take(&mut asg.matches0);
         out.matches1 = std::mem::take(&mut asg.matches1);

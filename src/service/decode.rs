@@ -9,7 +9,7 @@
 use super::config::Limits;
 use super::error::ServiceError;
 use super::proto;
-use crate::engine::{ImageInput, MatchOptions, Model};
+use crate::engine::{Geometry, ImageInput, MatchOptions, Model};
 
 /// One image, decoded and owned.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -17,6 +17,8 @@ pub struct OwnedImage {
     pub keypoints: Vec<f32>,
     pub descriptors: Vec<f32>,
     pub scores: Option<Vec<f32>>,
+    /// SIFT sizes and orientations, both or neither.
+    pub geometry: Option<(Vec<f32>, Vec<f32>)>,
     pub width: f32,
     pub height: f32,
 }
@@ -27,6 +29,10 @@ impl OwnedImage {
             keypoints: &self.keypoints,
             descriptors: &self.descriptors,
             scores: self.scores.as_deref(),
+            geometry: self.geometry.as_ref().map(|(s, o)| Geometry {
+                sizes: s,
+                orientations: o,
+            }),
             width: self.width,
             height: self.height,
         }
@@ -206,10 +212,26 @@ fn decode_image(
     } else {
         Some(img.scores)
     };
+    let geometry = match (img.sizes.is_empty(), img.orientations.is_empty()) {
+        (true, true) => None,
+        (false, false) => Some((img.sizes, img.orientations)),
+        (empty_sizes, _) => {
+            let (sent, missing) = if empty_sizes {
+                ("orientations", "sizes")
+            } else {
+                ("sizes", "orientations")
+            };
+            return Err(ServiceError::invalid(
+                f(missing),
+                format!("missing: {sent} were sent, and sizes and orientations go together"),
+            ));
+        }
+    };
     Ok(OwnedImage {
         keypoints: img.keypoints,
         descriptors,
         scores,
+        geometry,
         width: img.width,
         height: img.height,
     })
@@ -227,6 +249,10 @@ pub fn decode_options(
     let Some(o) = o else { return Ok(opts) };
     if let Some(t) = o.threshold {
         opts.threshold = t;
+        opts.rescored_threshold = t;
+    }
+    if o.rescore.is_some() {
+        opts.rescore = o.rescore;
     }
     if let Some(i) = o.sinkhorn_iterations {
         let i = usize::try_from(i).unwrap_or(usize::MAX);
@@ -275,6 +301,7 @@ pub fn decode_planned(
     let b = decode_image("image1", req.image1, dim)?;
     model.validate_image("image0", &a.as_input())?;
     model.validate_image("image1", &b.as_input())?;
+    model.rescoring(&a.as_input(), &b.as_input(), &plan.options)?;
     Ok(DecodedRequest {
         id: req.id,
         images: [a, b],
@@ -341,6 +368,14 @@ pub fn decode_one_to_many(
         let which = format!("references[{i}]");
         let b = decode_image(&which, Some(r), dim)?;
         model.validate_image(&which, &b.as_input())?;
+        model
+            .rescoring(&query.as_input(), &b.as_input(), &plan.options)
+            .map_err(|e| match e {
+                crate::engine::EngineError::InvalidInput { field, reason } => {
+                    crate::engine::EngineError::invalid(field, format!("{which}: {reason}"))
+                }
+                e => e,
+            })?;
         out.push(DecodedRequest {
             id: format!("{}/{i}", req.id),
             images: [query.clone(), b],

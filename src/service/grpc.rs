@@ -106,6 +106,7 @@ fn to_response(id: String, r: JobResult) -> proto::MatchResponse {
         }),
         sinkhorn_iterations: o.sinkhorn_iterations as u32,
         layers_run: o.layers_run as u32,
+        rescored: o.rescored,
     }
 }
 
@@ -261,6 +262,8 @@ impl Shared {
             default_threshold: self.model.default_options().threshold,
             default_prune_threshold: self.model.default_options().prune_threshold,
             default_exit_confidence: self.model.default_options().exit_confidence,
+            rescorer: self.model.rescorer().is_some(),
+            default_rescored_threshold: self.model.default_options().rescored_threshold,
         }
     }
 }

@@ -143,6 +143,7 @@ fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize
         keypoints: &k0,
         descriptors: &d0,
         scores: Some(&s0),
+        geometry: None,
         width: 640.0,
         height: 480.0,
     };
@@ -150,6 +151,7 @@ fn warm_up(model: &Model, ws: &mut Workspace, pool: &rayon::ThreadPool, n: usize
         keypoints: &k1,
         descriptors: &d1,
         scores: Some(&s1),
+        geometry: None,
         width: 640.0,
         height: 480.0,
     };

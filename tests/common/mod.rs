@@ -1,7 +1,7 @@
 //! Shared helpers of the integration tests: reading the parity fixtures, running the binary.
 #![allow(dead_code)]
 
-use makegnn::engine::{ImageInput, MatchOptions, Model};
+use makegnn::engine::{Geometry, ImageInput, MatchOptions, Model};
 use safetensors::tensor::{Dtype, SafeTensors};
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -91,6 +91,17 @@ impl Cases {
         Cases { bytes, names }
     }
 
+    /// A metadata entry of the file, parsed as a JSON list of names.
+    pub fn list(&self, key: &str) -> Vec<String> {
+        let (_, meta) = SafeTensors::read_metadata(&self.bytes).expect("metadata");
+        let v = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(key).cloned())
+            .unwrap_or_else(|| panic!("no metadata entry {key}"));
+        serde_json::from_str(&v).expect("list json")
+    }
+
     fn st(&self) -> SafeTensors<'_> {
         SafeTensors::deserialize(&self.bytes).expect("cases parse")
     }
@@ -163,10 +174,14 @@ impl Cases {
     pub fn input(&self, case: &str, side: usize) -> CaseImage {
         let g = |k: &str| self.f32s(&format!("{case}.in.{k}{side}"));
         let size = g("size");
+        let geometry = self
+            .has(&format!("{case}.in.sizes{side}"))
+            .then(|| (g("sizes"), g("oris")));
         CaseImage {
             keypoints: g("kpts"),
             descriptors: g("desc"),
             scores: g("scores"),
+            geometry,
             width: size[0],
             height: size[1],
         }
@@ -178,6 +193,8 @@ pub struct CaseImage {
     pub keypoints: Vec<f32>,
     pub descriptors: Vec<f32>,
     pub scores: Vec<f32>,
+    /// SIFT sizes and orientations, in the cases that carry them.
+    pub geometry: Option<(Vec<f32>, Vec<f32>)>,
     pub width: f32,
     pub height: f32,
 }
@@ -188,6 +205,10 @@ impl CaseImage {
             keypoints: &self.keypoints,
             descriptors: &self.descriptors,
             scores: Some(&self.scores),
+            geometry: self.geometry.as_ref().map(|(s, o)| Geometry {
+                sizes: s,
+                orientations: o,
+            }),
             width: self.width,
             height: self.height,
         }

@@ -59,7 +59,12 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(cfg: ServeConfig) -> TestServer {
-        let model = Arc::new(load_model(MODEL));
+        Self::start_model(cfg, MODEL).await
+    }
+
+    /// A server on the fixture model `name`.
+    pub async fn start_model(cfg: ServeConfig, name: &str) -> TestServer {
+        let model = Arc::new(load_model(name));
         let server = service::start(cfg, Arc::clone(&model))
             .await
             .expect("server starts");
@@ -186,6 +191,7 @@ pub fn case(model: &Model, cases: &Cases, name: &str, id: &str, f16: bool) -> Ca
             sinkhorn_tolerance: None,
             prune_threshold: (opts.prune_threshold > 0.0).then_some(opts.prune_threshold),
             exit_confidence: (opts.exit_confidence > 0.0).then_some(opts.exit_confidence),
+            rescore: opts.rescore,
         }),
     };
     Case {
@@ -225,4 +231,5 @@ pub fn assert_same(tag: &str, got: &proto::MatchResponse, want: &MatchOutput) {
         got.sinkhorn_iterations as usize, want.sinkhorn_iterations,
         "{tag}: sinkhorn iterations"
     );
+    assert_eq!(got.rescored, want.rescored, "{tag}: rescored");
 }
