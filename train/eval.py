@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import data as D  # noqa: E402
 import rescore as R  # noqa: E402
-from export import default_threshold, load_model  # noqa: E402
+from export import default_threshold, file_metadata, load_model  # noqa: E402
 from model import DEFAULT_THRESHOLD, Config, MaKeGNN  # noqa: E402
 
 DEV = os.path.join(D.DATA_ROOT, "dev")
@@ -676,7 +676,8 @@ def main() -> None:
     ap.add_argument("--rescorer", default=None, metavar="JSON",
                     help="also run each weights file's matches rescored for geometric "
                     "consistency (rescore.py; geometry_consistency.py --write-rescorer), at the "
-                    "rescorer's calibrated threshold, compared with the file itself")
+                    "rescorer's calibrated threshold, compared with the file itself; by default "
+                    "a file's own rescorer (its `rescorer` metadata) is run so")
     ap.add_argument("--ransac-full", action="store_true",
                     help="also estimate with a RANSAC that runs all its iterations (RANSAC_FULL)")
     args = ap.parse_args()
@@ -709,9 +710,13 @@ def main() -> None:
         # only filters the matches, docs/model.md)
         methods[label] = memoised(model_matcher(model, args.ratio, 0.0))
         methods[label].file = True
+        rescorer = None
         if args.rescorer:
             with open(args.rescorer) as fh:
                 rescorer = R.Rescorer.loads(fh.read())
+        elif path.endswith(".safetensors") and "rescorer" in file_metadata(path):
+            rescorer = R.Rescorer.loads(file_metadata(path)["rescorer"])
+        if rescorer is not None:
             name = f"{label} rescored"
             pruned[name] = label
             methods[name] = rescored_matcher(methods[label], rescorer, rescorer.threshold)

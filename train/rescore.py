@@ -130,3 +130,37 @@ def rescore_pair(rescorer: Rescorer, m0: np.ndarray, s0: np.ndarray, f0: dict,
                              f1["kori"][j], rescorer.consensus)
     out[i] = rescorer(x)
     return out
+
+
+def attach(weights: str, rescorer_json: str, out: str, version: str | None = None) -> None:
+    """Write ``weights`` with the rescorer of ``rescorer_json`` in its ``rescorer`` metadata (and
+    ``model_version`` set to ``version``, if given); the tensors are copied unchanged."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with open(rescorer_json) as fh:
+        r = Rescorer.loads(fh.read())
+    with safe_open(weights, "pt") as f:
+        meta = dict(f.metadata() or {})
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta["rescorer"] = r.dumps()
+    if version:
+        meta["model_version"] = version
+    save_file(tensors, out, metadata=meta)
+
+
+def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="attach a fitted rescorer (JSON, "
+                                 "geometry_consistency.py --write-rescorer) to a weights file")
+    ap.add_argument("weights")
+    ap.add_argument("rescorer")
+    ap.add_argument("out")
+    ap.add_argument("--version", default=None, help="the output's model_version")
+    args = ap.parse_args()
+    attach(args.weights, args.rescorer, args.out, args.version)
+
+
+if __name__ == "__main__":
+    main()

@@ -79,8 +79,9 @@ def shipped_server():
 
 def test_rootsift_is_unit_norm_and_sorted():
     img = cv2.imread(str(TEXTURE), cv2.IMREAD_GRAYSCALE)
-    k, d, s = rootsift(img, 300)
+    k, d, s, sizes, oris = rootsift(img, 300)
     assert k.shape == (300, 2) and d.shape == (300, 128)
+    assert sizes.shape == oris.shape == (300,) and (sizes > 0).all()
     assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-4) and (d >= 0).all()
     assert (np.diff(s) <= 0).all()
 

@@ -19,6 +19,8 @@ from .client import (
     RetryPolicy,
     UnavailableError,
     build_request,
+    encode_image,
+    keypoint_geometry,
 )
 
 __version__ = "0.1.0"
@@ -35,5 +37,7 @@ __all__ = [
     "UnavailableError",
     "DeadlineExceededError",
     "build_request",
+    "encode_image",
+    "keypoint_geometry",
     "__version__",
 ]

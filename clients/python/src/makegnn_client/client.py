@@ -37,6 +37,7 @@ __all__ = [
     "UnavailableError",
     "DeadlineExceededError",
     "OPTION_NAMES",
+    "keypoint_geometry",
 ]
 
 #: The keyword options of `Client.match` / `Client.match_many` (MatchOptions in the proto).
@@ -49,6 +50,7 @@ OPTION_NAMES = (
     "sinkhorn_tolerance",
     "prune_threshold",
     "exit_confidence",
+    "rescore",
 )
 
 PathOrBytes = Union[str, os.PathLike, bytes, None]
@@ -156,6 +158,9 @@ class MatchResult:
     attempts: int = 1
     #: BCAS + MKACA layers run (fewer than the model's after an early exit).
     layers_run: int = 0
+    #: Whether the scores are the geometric-consistency rescoring's (both images sent SIFT sizes
+    #: and orientations, and the server's weights carry a rescorer).
+    rescored: bool = False
 
     @property
     def num_matches(self) -> int:
@@ -186,6 +191,7 @@ class MatchResult:
             sinkhorn_iterations=r.sinkhorn_iterations,
             attempts=attempts,
             layers_run=r.layers_run,
+            rescored=r.rescored,
         )
 
 
@@ -213,8 +219,15 @@ def encode_image(
     keypoint_scores: Any = None,
     f16: bool = False,
     which: str = "image",
+    sizes: Any = None,
+    orientations: Any = None,
 ) -> "pb.Image":
-    """An `Image` message from (N, 2) keypoints, (N, D) descriptors and (width, height)."""
+    """An `Image` message from (N, 2) keypoints, (N, D) descriptors and (width, height).
+
+    sizes / orientations: optional SIFT geometry, (N,) each and both or neither: the keypoint's
+    diameter in pixels as OpenCV's `KeyPoint.size` (`keypoint_geometry` converts OpenCV and
+    COLMAP keypoints) and its orientation in radians. They let a server whose weights carry a
+    rescorer rescore the pair's matches for geometric consistency."""
     k = np.asarray(keypoints, dtype=np.float32)
     if k.size == 0:
         k = k.reshape(0, 2)
@@ -240,7 +253,40 @@ def encode_image(
         if s.shape[0] != n:
             raise ValueError(f"{which}: {s.shape[0]} keypoint scores for {n} keypoints")
         img.scores.extend(s.tolist())
+    if (sizes is None) != (orientations is None):
+        raise ValueError(f"{which}: send sizes and orientations together")
+    if sizes is not None:
+        for name, v in (("sizes", sizes), ("orientations", orientations)):
+            a = np.asarray(v, dtype=np.float32).reshape(-1)
+            if a.shape[0] != n:
+                raise ValueError(f"{which}: {a.shape[0]} {name} for {n} keypoints")
+            getattr(img, name).extend(a.tolist())
     return img
+
+
+def keypoint_geometry(keypoints: Any, convention: str = "opencv") -> Tuple[np.ndarray, np.ndarray]:
+    """(sizes, orientations) as the service takes them, from a detector's keypoints.
+
+    convention "opencv": a list of `cv2.KeyPoint` (size is the diameter; angle in degrees).
+    "colmap": COLMAP / pycolmap keypoints, an (N, 4) array of (x, y, scale, orientation in
+    radians) or an (N, 6) array of (x, y, a11, a12, a21, a22) affine shapes; COLMAP's scale is
+    the detection's Gaussian sigma, half OpenCV's diameter."""
+    if convention == "opencv":
+        sizes = np.array([k.size for k in keypoints], dtype=np.float32)
+        oris = np.deg2rad(np.array([k.angle for k in keypoints], dtype=np.float64)).astype(np.float32)
+        return sizes, oris
+    if convention != "colmap":
+        raise ValueError('convention must be "opencv" or "colmap"')
+    k = np.asarray(keypoints, dtype=np.float64)
+    if k.ndim != 2 or k.shape[1] not in (4, 6):
+        raise ValueError(f"COLMAP keypoints must be (N, 4) or (N, 6), got shape {k.shape}")
+    if k.shape[1] == 4:
+        scale, ori = k[:, 2], k[:, 3]
+    else:
+        a11, a12, a21, a22 = k[:, 2], k[:, 3], k[:, 4], k[:, 5]
+        scale = np.sqrt(np.abs(a11 * a22 - a12 * a21))
+        ori = np.arctan2(a21, a11)
+    return (2 * scale).astype(np.float32), ori.astype(np.float32)
 
 
 def encode_options(options: Mapping[str, Any]) -> Optional["pb.MatchOptions"]:
@@ -252,8 +298,8 @@ def encode_options(options: Mapping[str, Any]) -> Optional["pb.MatchOptions"]:
         return None
     o = pb.MatchOptions()
     for k, v in set_.items():
-        if k == "return_sampled_indices":
-            o.return_sampled_indices = bool(v)
+        if k in ("return_sampled_indices", "rescore"):
+            setattr(o, k, bool(v))
         elif k in ("sinkhorn_iterations", "k"):
             setattr(o, k, int(v))
         else:
@@ -272,20 +318,24 @@ def build_request(
     id: str = "",
     keypoint_scores0: Any = None,
     keypoint_scores1: Any = None,
+    sizes0: Any = None,
+    orientations0: Any = None,
+    sizes1: Any = None,
+    orientations1: Any = None,
     f16: bool = False,
     **options: Any,
 ) -> "pb.MatchRequest":
     """A `MatchRequest` from numpy-like inputs (see `Client.match`)."""
     return pb.MatchRequest(
         id=id,
-        image0=encode_image(kpts0, desc0, size0, keypoint_scores0, f16, "image0"),
-        image1=encode_image(kpts1, desc1, size1, keypoint_scores1, f16, "image1"),
+        image0=encode_image(kpts0, desc0, size0, keypoint_scores0, f16, "image0", sizes0, orientations0),
+        image1=encode_image(kpts1, desc1, size1, keypoint_scores1, f16, "image1", sizes1, orientations1),
         options=encode_options(options),
     )
 
 
 _PAIR_KEYS = ("kpts0", "desc0", "size0", "kpts1", "desc1", "size1")
-_PAIR_EXTRA = ("id", "keypoint_scores0", "keypoint_scores1")
+_PAIR_EXTRA = ("id", "keypoint_scores0", "keypoint_scores1", "sizes0", "orientations0", "sizes1", "orientations1")
 
 
 def _pair_request(pair: Any, index: int, f16: bool, options: Mapping[str, Any]) -> "pb.MatchRequest":
@@ -446,6 +496,10 @@ class Client:
         *,
         keypoint_scores0: Any = None,
         keypoint_scores1: Any = None,
+        sizes0: Any = None,
+        orientations0: Any = None,
+        sizes1: Any = None,
+        orientations1: Any = None,
         id: str = "",
         timeout: Any = "default",
         f16: Optional[bool] = None,
@@ -455,8 +509,10 @@ class Client:
 
         kpts0 / kpts1: (N, 2) keypoints (x, y) in pixels; desc0 / desc1: (N, D) descriptors;
         size0 / size1: (width, height). keypoint_scores0/1: optional detection scores (N,).
+        sizes0/1, orientations0/1: optional SIFT geometry (N,) each (see `encode_image`); with
+        them a server whose weights carry a rescorer rescores the matches (`MatchResult.rescored`).
         Options (unset: model defaults): threshold, sinkhorn_iterations, sampling_ratio, k,
-        return_sampled_indices, sinkhorn_tolerance, prune_threshold, exit_confidence.
+        return_sampled_indices, sinkhorn_tolerance, prune_threshold, exit_confidence, rescore.
         timeout: deadline in seconds for the whole call including retries (default: the client's).
         Raises InvalidArgumentError, ResourceExhaustedError, UnavailableError,
         DeadlineExceededError or MatchError.
@@ -471,6 +527,10 @@ class Client:
             id=id,
             keypoint_scores0=keypoint_scores0,
             keypoint_scores1=keypoint_scores1,
+            sizes0=sizes0,
+            orientations0=orientations0,
+            sizes1=sizes1,
+            orientations1=orientations1,
             f16=self.f16 if f16 is None else f16,
             **options,
         )
@@ -514,7 +574,8 @@ class Client:
     ) -> List[MatchResult]:
         """Match one query image against K references in one call (MatchOneToMany): the query is
         sent once and the K pairs are admitted and queued together. `query` and each reference
-        are (kpts, desc, size) or (kpts, desc, size, keypoint_scores) tuples, or `pb.Image`.
+        are (kpts, desc, size), (kpts, desc, size, keypoint_scores) or (kpts, desc, size,
+        keypoint_scores, sizes, orientations) tuples (keypoint_scores may be None), or `pb.Image`.
         Returns K MatchResults in reference order (query = image0, reference = image1).
         Options as in `match`. Retried as a whole on RESOURCE_EXHAUSTED / UNAVAILABLE."""
         use_f16 = self.f16 if f16 is None else f16
@@ -522,9 +583,12 @@ class Client:
         def image(x: Any, which: str) -> "pb.Image":
             if isinstance(x, pb.Image):
                 return x
-            if len(x) not in (3, 4):
-                raise ValueError(f"{which}: expected (kpts, desc, size[, keypoint_scores]) or a pb.Image")
-            return encode_image(x[0], x[1], x[2], x[3] if len(x) == 4 else None, use_f16, which)
+            if len(x) not in (3, 4, 6):
+                raise ValueError(
+                    f"{which}: expected (kpts, desc, size[, keypoint_scores[, sizes, orientations]]) or a pb.Image"
+                )
+            geometry = (x[4], x[5]) if len(x) == 6 else (None, None)
+            return encode_image(x[0], x[1], x[2], x[3] if len(x) >= 4 else None, use_f16, which, *geometry)
 
         req = pb.OneToManyRequest(
             id=id,

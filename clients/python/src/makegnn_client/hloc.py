@@ -7,6 +7,12 @@ Inputs (a dict, as hloc's match_features.py builds it; batched B x ... or unbatc
     image_size0 / image_size1   (B, 2) as (width, height), or image0 / image1 (B, C, H, W)
                                 (only their shape is read, as hloc's FeaturePairsDataset passes)
     scores0 / scores1           optional detection scores (sent when conf["send_scores"])
+    sizes0 / sizes1, orientations0 / orientations1
+                                optional SIFT geometry (B, N) each: diameters in pixels as
+                                OpenCV's KeyPoint.size, orientations in radians
+                                (`makegnn_client.keypoint_geometry` converts OpenCV and COLMAP
+                                keypoints); sent unless conf["send_geometry"] is False, so a
+                                server whose weights carry a rescorer rescores the matches
 Outputs:
     matches0 (B, N0) int64 (-1: unmatched), matching_scores0 (B, N0) float32, and likewise
     matches1 / matching_scores1, plus matchability0 / matchability1.
@@ -64,6 +70,7 @@ DEFAULT_CONF: Dict[str, Any] = {
     # input handling
     "descriptors_layout": "auto",  # "DN" (hloc), "ND", or "auto" (DN unless the shape says ND)
     "send_scores": False,  # send scores0/1 as detection scores (models with encoder_scores)
+    "send_geometry": True,  # send sizes0/1 and orientations0/1 when the data carries them
     "clip_keypoints": True,  # clamp keypoints into [0, size]: hloc's (x + .5) * s - .5 can dip below 0
 }
 
@@ -161,6 +168,12 @@ class MaKeGNNMatcherMixin:
             sc0, sc1 = _np(data["scores0"]), _np(data["scores1"])
             if not batched:
                 sc0, sc1 = sc0[None], sc1[None]
+        geometry = None
+        keys = ("sizes0", "orientations0", "sizes1", "orientations1")
+        if c["send_geometry"] and all(k in data for k in keys):
+            geometry = [_np(data[k]) for k in keys]
+            if not batched:
+                geometry = [g[None] for g in geometry]
         pairs: List[Dict[str, Any]] = []
         for j in range(b):
             kp0, kp1 = k0[j].astype(np.float32), k1[j].astype(np.float32)
@@ -170,6 +183,8 @@ class MaKeGNNMatcherMixin:
             p: Dict[str, Any] = dict(kpts0=kp0, desc0=d0[j], size0=s0[j], kpts1=kp1, desc1=d1[j], size1=s1[j])
             if sc0 is not None:
                 p["keypoint_scores0"], p["keypoint_scores1"] = sc0[j], sc1[j]
+            if geometry is not None:
+                p.update({k: g[j] for k, g in zip(keys, geometry)})
             pairs.append(p)
         if b == 1:
             p = dict(pairs[0])

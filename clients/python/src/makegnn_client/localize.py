@@ -228,7 +228,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     gray = cv2.imread(args.query, cv2.IMREAD_GRAYSCALE)
     if gray is None:
         raise SystemExit(f"{args.query}: not an image OpenCV can read")
-    kpts, desc, _ = rootsift(gray, args.num_keypoints)
+    kpts, desc, _, _, _ = rootsift(gray, args.num_keypoints)
     size = (gray.shape[1], gray.shape[0])
     cam = next(iter(rec.cameras.values()))
     if (cam.width, cam.height) != size:

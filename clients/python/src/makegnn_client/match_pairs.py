@@ -4,8 +4,9 @@
         --server matcher-0:50051 --server matcher-1:50051
 
 Input: an hloc features file (HDF5, one group per image name holding `keypoints` (N, 2),
-`descriptors` (D, N), `image_size` (2,) as width, height, optional `scores` (N,)) and an hloc
-pairs file (two image names a line). Output: an hloc matches file: one group per pair, named as
+`descriptors` (D, N), `image_size` (2,) as width, height, optional `scores` (N,), optional
+`sizes` and `orientations` (N,), SIFT geometry as `Client.match` takes it, sent when both are
+present) and an hloc pairs file (two image names a line). Output: an hloc matches file: one group per pair, named as
 hloc's `names_to_pair` names it (`name0/name1`, with "/" inside a name replaced by "-"), holding
 `matches0` (N0,) (int16 as hloc writes it, int32 past 32767 keypoints; -1 unmatched) and
 `matching_scores0` (N0,) float16. hloc's `find_pair` / `get_matches`, pixsfm and
@@ -142,6 +143,9 @@ class ImageFeatures:
     descriptors: np.ndarray  # (N, D), float16 or float32 as stored
     size: Tuple[float, float]  # (width, height)
     scores: Optional[np.ndarray]  # (N,) float32
+    #: SIFT geometry, the `sizes` (diameter, px) and `orientations` (radians) datasets, when the
+    #: file has both (N,) float32
+    geometry: Optional[Tuple[np.ndarray, np.ndarray]] = None
 
 
 class FeatureFile:
@@ -199,7 +203,13 @@ class FeatureFile:
             scores = np.asarray(g["scores"][()], dtype=np.float32).reshape(-1) if "scores" in g else None
             if scores is not None and len(scores) != n:
                 scores = None
-            feat = ImageFeatures(kpts, desc, (w, h), scores)
+            geometry = None
+            if "sizes" in g and "orientations" in g:
+                z, o = (np.asarray(g[k][()], dtype=np.float32).reshape(-1) for k in ("sizes", "orientations"))
+                if len(z) != n or len(o) != n:
+                    raise ValueError(f"{self._path}: image {name!r}: sizes/orientations are not one per keypoint")
+                geometry = (z, o)
+            feat = ImageFeatures(kpts, desc, (w, h), scores, geometry)
             self._cache[name] = feat
             if len(self._cache) > self._capacity:
                 self._cache.popitem(last=False)
@@ -555,9 +565,13 @@ def match_pairs(
         def request_of(i: int) -> "pb.MatchRequest":
             a, b = pairs[i]
             fa, fb = feats.get(a), feats.get(b)
+            geometry = {}
+            if fa.geometry is not None and fb.geometry is not None:
+                geometry = dict(sizes0=fa.geometry[0], orientations0=fa.geometry[1],
+                                sizes1=fb.geometry[0], orientations1=fb.geometry[1])
             return build_request(
                 fa.keypoints, fa.descriptors, fa.size, fb.keypoints, fb.descriptors, fb.size,
-                id=str(i), keypoint_scores0=fa.scores, keypoint_scores1=fb.scores, f16=f16,
+                id=str(i), keypoint_scores0=fa.scores, keypoint_scores1=fb.scores, f16=f16, **geometry,
             )
 
         # Pairs with an image without keypoints have no matches; hloc still writes them.

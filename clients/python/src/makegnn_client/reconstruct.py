@@ -57,21 +57,26 @@ def list_images(root: str) -> List[str]:
     return sorted(out)
 
 
-def rootsift(gray: np.ndarray, n: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(keypoints (N, 2) OpenCV pixel coordinates, RootSIFT descriptors (N, 128), responses):
-    the n strongest SIFT keypoints, descriptors L1-normalised, square-rooted (unit L2 norm)."""
+def rootsift(gray: np.ndarray, n: int) -> Tuple[np.ndarray, ...]:
+    """(keypoints (N, 2) OpenCV pixel coordinates, RootSIFT descriptors (N, 128), responses,
+    sizes (N,) px, orientations (N,) radians): the n strongest SIFT keypoints, descriptors
+    L1-normalised, square-rooted (unit L2 norm)."""
+    from .client import keypoint_geometry
+
     cv2, _ = _imports()
     sift = cv2.SIFT_create(nfeatures=n)
     kps, desc = sift.detectAndCompute(gray, None)
     if desc is None or not kps:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32)
+        z = np.zeros(0, np.float32)
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), z, z, z
     resp = np.array([k.response for k in kps], np.float32)
     order = np.argsort(-resp, kind="stable")[:n]
     pts = np.array([k.pt for k in kps], np.float32)[order]
     d = desc[order].astype(np.float32)
     d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
     d = np.sqrt(d)
-    return pts, d, resp[order]
+    sizes, oris = keypoint_geometry([kps[i] for i in order])
+    return pts, d, resp[order], sizes, oris
 
 
 def extract(image_dir: str, names: Sequence[str], path: str, n: int) -> None:
@@ -79,18 +84,20 @@ def extract(image_dir: str, names: Sequence[str], path: str, n: int) -> None:
     cv2, _ = _imports()
     h5py = _h5py()
     with h5py.File(path, "a") as fd:
-        todo = [name for name in names if name not in fd or "descriptors" not in fd[name]]
+        todo = [name for name in names if name not in fd or "orientations" not in fd[name]]
         for i, name in enumerate(todo):
             gray = cv2.imread(os.path.join(image_dir, name), cv2.IMREAD_GRAYSCALE)
             if gray is None:
                 raise SystemExit(f"{os.path.join(image_dir, name)}: not an image OpenCV can read")
-            k, d, s = rootsift(gray, n)
+            k, d, s, sizes, oris = rootsift(gray, n)
             if name in fd:
                 del fd[name]
             g = fd.create_group(name)
             g.create_dataset("keypoints", data=k)
             g.create_dataset("descriptors", data=d.T.astype(np.float16))
             g.create_dataset("scores", data=s)
+            g.create_dataset("sizes", data=sizes)
+            g.create_dataset("orientations", data=oris)
             g.create_dataset("image_size", data=np.array([gray.shape[1], gray.shape[0]]))
             if (i + 1) % 10 == 0 or i + 1 == len(todo):
                 log.info("RootSIFT: %d / %d images", i + 1, len(todo))

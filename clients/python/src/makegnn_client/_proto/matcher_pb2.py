@@ -14,7 +14,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18makegnn/v1/matcher.proto\x12\nmakegnn.v1\"|\n\x05Image\x12\x11\n\tkeypoints\x18\x01 \x03(\x02\x12\r\n\x05width\x18\x02 \x01(\x02\x12\x0e\n\x06height\x18\x03 \x01(\x02\x12\x10\n\x06\x66\x33\x32_le\x18\x04 \x01(\x0cH\x00\x12\x10\n\x06\x66\x31\x36_le\x18\x05 \x01(\x0cH\x00\x12\x0e\n\x06scores\x18\x06 \x03(\x02\x42\r\n\x0b\x64\x65scriptors\"\xf0\x02\n\x0cMatchOptions\x12\x16\n\tthreshold\x18\x01 \x01(\x02H\x00\x88\x01\x01\x12 \n\x13sinkhorn_iterations\x18\x02 \x01(\rH\x01\x88\x01\x01\x12\x1b\n\x0esampling_ratio\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x0e\n\x01k\x18\x04 \x01(\rH\x03\x88\x01\x01\x12\x1e\n\x16return_sampled_indices\x18\x05 \x01(\x08\x12\x1f\n\x12sinkhorn_tolerance\x18\x06 \x01(\x02H\x04\x88\x01\x01\x12\x1c\n\x0fprune_threshold\x18\x07 \x01(\x02H\x05\x88\x01\x01\x12\x1c\n\x0f\x65xit_confidence\x18\x08 \x01(\x02H\x06\x88\x01\x01\x42\x0c\n\n_thresholdB\x16\n\x14_sinkhorn_iterationsB\x11\n\x0f_sampling_ratioB\x04\n\x02_kB\x15\n\x13_sinkhorn_toleranceB\x12\n\x10_prune_thresholdB\x12\n\x10_exit_confidence\"\x8b\x01\n\x0cMatchRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12!\n\x06image0\x18\x02 \x01(\x0b\x32\x11.makegnn.v1.Image\x12!\n\x06image1\x18\x03 \x01(\x0b\x32\x11.makegnn.v1.Image\x12)\n\x07options\x18\x04 \x01(\x0b\x32\x18.makegnn.v1.MatchOptions\"4\n\x0eSampledIndices\x12\x10\n\x08indices0\x18\x01 \x03(\r\x12\x10\n\x08indices1\x18\x02 \x03(\r\"B\n\x06Timing\x12\x10\n\x08queue_us\x18\x01 \x01(\x04\x12\x12\n\ncompute_us\x18\x02 \x01(\x04\x12\x12\n\nbatch_size\x18\x03 \x01(\r\"\x91\x02\n\rMatchResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12\x10\n\x08matches0\x18\x02 \x03(\x05\x12\x10\n\x08matches1\x18\x03 \x03(\x05\x12\x0f\n\x07scores0\x18\x04 \x03(\x02\x12\x0f\n\x07scores1\x18\x05 \x03(\x02\x12\x15\n\rmatchability0\x18\x06 \x03(\x02\x12\x15\n\rmatchability1\x18\x07 \x03(\x02\x12+\n\x07sampled\x18\x08 \x03(\x0b\x32\x1a.makegnn.v1.SampledIndices\x12\"\n\x06timing\x18\t \x01(\x0b\x32\x12.makegnn.v1.Timing\x12\x1b\n\x13sinkhorn_iterations\x18\n \x01(\r\x12\x12\n\nlayers_run\x18\x0b \x01(\r\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"~\n\x13MatchStreamResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12-\n\x08response\x18\x02 \x01(\x0b\x32\x19.makegnn.v1.MatchResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.makegnn.v1.ErrorH\x00\x42\x08\n\x06result\"\x92\x01\n\x10OneToManyRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12 \n\x05query\x18\x02 \x01(\x0b\x32\x11.makegnn.v1.Image\x12%\n\nreferences\x18\x03 \x03(\x0b\x32\x11.makegnn.v1.Image\x12)\n\x07options\x18\x04 \x01(\x0b\x32\x18.makegnn.v1.MatchOptions\"K\n\x11OneToManyResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12*\n\x07results\x18\x02 \x03(\x0b\x32\x19.makegnn.v1.MatchResponse\"\x15\n\x13GetModelInfoRequest\"\xcf\x02\n\x0cServerLimits\x12\x1f\n\x17max_keypoints_per_image\x18\x01 \x01(\r\x12\x17\n\x0fmax_batch_pairs\x18\x02 \x01(\r\x12\x16\n\x0emax_batch_cost\x18\x03 \x01(\x04\x12\x1c\n\x14max_queued_keypoints\x18\x04 \x01(\x04\x12\x1b\n\x13max_queued_requests\x18\x05 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x06 \x01(\x04\x12\x0f\n\x07workers\x18\x07 \x01(\r\x12\x1a\n\x12threads_per_worker\x18\x08 \x01(\r\x12\x15\n\rstream_window\x18\t \x01(\r\x12\x1a\n\x12max_queue_delay_us\x18\n \x01(\x04\x12\x1f\n\x17max_sinkhorn_iterations\x18\x0b \x01(\r\x12\x16\n\x0emax_references\x18\x0c \x01(\r\"\xb3\x03\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x16\n\x0e\x63ontent_sha256\x18\x03 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x04 \x01(\r\x12\r\n\x05heads\x18\x05 \x01(\r\x12\x12\n\nica_layers\x18\x06 \x01(\r\x12\x13\n\x0b\x62\x63\x61s_layers\x18\x07 \x01(\r\x12\x16\n\x0e\x65ncoder_scores\x18\x08 \x01(\x08\x12\x18\n\x10\x65ncoder_channels\x18\t \x03(\r\x12(\n\x06limits\x18\n \x01(\x0b\x32\x18.makegnn.v1.ServerLimits\x12\x35\n\x08metadata\x18\x0b \x03(\x0b\x32#.makegnn.v1.ModelInfo.MetadataEntry\x12\x19\n\x11\x64\x65\x66\x61ult_threshold\x18\x0c \x01(\x02\x12\x1f\n\x17\x64\x65\x66\x61ult_prune_threshold\x18\r \x01(\x02\x12\x1f\n\x17\x64\x65\x66\x61ult_exit_confidence\x18\x0e \x01(\x02\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xac\x02\n\x07Matcher\x12<\n\x05Match\x12\x18.makegnn.v1.MatchRequest\x1a\x19.makegnn.v1.MatchResponse\x12L\n\x0bMatchStream\x12\x18.makegnn.v1.MatchRequest\x1a\x1f.makegnn.v1.MatchStreamResponse(\x01\x30\x01\x12M\n\x0eMatchOneToMany\x12\x1c.makegnn.v1.OneToManyRequest\x1a\x1d.makegnn.v1.OneToManyResponse\x12\x46\n\x0cGetModelInfo\x12\x1f.makegnn.v1.GetModelInfoRequest\x1a\x15.makegnn.v1.ModelInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18makegnn/v1/matcher.proto\x12\nmakegnn.v1\"\xa1\x01\n\x05Image\x12\x11\n\tkeypoints\x18\x01 \x03(\x02\x12\r\n\x05width\x18\x02 \x01(\x02\x12\x0e\n\x06height\x18\x03 \x01(\x02\x12\x10\n\x06\x66\x33\x32_le\x18\x04 \x01(\x0cH\x00\x12\x10\n\x06\x66\x31\x36_le\x18\x05 \x01(\x0cH\x00\x12\x0e\n\x06scores\x18\x06 \x03(\x02\x12\r\n\x05sizes\x18\x07 \x03(\x02\x12\x14\n\x0corientations\x18\x08 \x03(\x02\x42\r\n\x0b\x64\x65scriptors\"\x92\x03\n\x0cMatchOptions\x12\x16\n\tthreshold\x18\x01 \x01(\x02H\x00\x88\x01\x01\x12 \n\x13sinkhorn_iterations\x18\x02 \x01(\rH\x01\x88\x01\x01\x12\x1b\n\x0esampling_ratio\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x0e\n\x01k\x18\x04 \x01(\rH\x03\x88\x01\x01\x12\x1e\n\x16return_sampled_indices\x18\x05 \x01(\x08\x12\x1f\n\x12sinkhorn_tolerance\x18\x06 \x01(\x02H\x04\x88\x01\x01\x12\x1c\n\x0fprune_threshold\x18\x07 \x01(\x02H\x05\x88\x01\x01\x12\x1c\n\x0f\x65xit_confidence\x18\x08 \x01(\x02H\x06\x88\x01\x01\x12\x14\n\x07rescore\x18\t \x01(\x08H\x07\x88\x01\x01\x42\x0c\n\n_thresholdB\x16\n\x14_sinkhorn_iterationsB\x11\n\x0f_sampling_ratioB\x04\n\x02_kB\x15\n\x13_sinkhorn_toleranceB\x12\n\x10_prune_thresholdB\x12\n\x10_exit_confidenceB\n\n\x08_rescore\"\x8b\x01\n\x0cMatchRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12!\n\x06image0\x18\x02 \x01(\x0b\x32\x11.makegnn.v1.Image\x12!\n\x06image1\x18\x03 \x01(\x0b\x32\x11.makegnn.v1.Image\x12)\n\x07options\x18\x04 \x01(\x0b\x32\x18.makegnn.v1.MatchOptions\"4\n\x0eSampledIndices\x12\x10\n\x08indices0\x18\x01 \x03(\r\x12\x10\n\x08indices1\x18\x02 \x03(\r\"B\n\x06Timing\x12\x10\n\x08queue_us\x18\x01 \x01(\x04\x12\x12\n\ncompute_us\x18\x02 \x01(\x04\x12\x12\n\nbatch_size\x18\x03 \x01(\r\"\xa3\x02\n\rMatchResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12\x10\n\x08matches0\x18\x02 \x03(\x05\x12\x10\n\x08matches1\x18\x03 \x03(\x05\x12\x0f\n\x07scores0\x18\x04 \x03(\x02\x12\x0f\n\x07scores1\x18\x05 \x03(\x02\x12\x15\n\rmatchability0\x18\x06 \x03(\x02\x12\x15\n\rmatchability1\x18\x07 \x03(\x02\x12+\n\x07sampled\x18\x08 \x03(\x0b\x32\x1a.makegnn.v1.SampledIndices\x12\"\n\x06timing\x18\t \x01(\x0b\x32\x12.makegnn.v1.Timing\x12\x1b\n\x13sinkhorn_iterations\x18\n \x01(\r\x12\x12\n\nlayers_run\x18\x0b \x01(\r\x12\x10\n\x08rescored\x18\x0c \x01(\x08\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"~\n\x13MatchStreamResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12-\n\x08response\x18\x02 \x01(\x0b\x32\x19.makegnn.v1.MatchResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.makegnn.v1.ErrorH\x00\x42\x08\n\x06result\"\x92\x01\n\x10OneToManyRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12 \n\x05query\x18\x02 \x01(\x0b\x32\x11.makegnn.v1.Image\x12%\n\nreferences\x18\x03 \x03(\x0b\x32\x11.makegnn.v1.Image\x12)\n\x07options\x18\x04 \x01(\x0b\x32\x18.makegnn.v1.MatchOptions\"K\n\x11OneToManyResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12*\n\x07results\x18\x02 \x03(\x0b\x32\x19.makegnn.v1.MatchResponse\"\x15\n\x13GetModelInfoRequest\"\xcf\x02\n\x0cServerLimits\x12\x1f\n\x17max_keypoints_per_image\x18\x01 \x01(\r\x12\x17\n\x0fmax_batch_pairs\x18\x02 \x01(\r\x12\x16\n\x0emax_batch_cost\x18\x03 \x01(\x04\x12\x1c\n\x14max_queued_keypoints\x18\x04 \x01(\x04\x12\x1b\n\x13max_queued_requests\x18\x05 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x06 \x01(\x04\x12\x0f\n\x07workers\x18\x07 \x01(\r\x12\x1a\n\x12threads_per_worker\x18\x08 \x01(\r\x12\x15\n\rstream_window\x18\t \x01(\r\x12\x1a\n\x12max_queue_delay_us\x18\n \x01(\x04\x12\x1f\n\x17max_sinkhorn_iterations\x18\x0b \x01(\r\x12\x16\n\x0emax_references\x18\x0c \x01(\r\"\xe9\x03\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x16\n\x0e\x63ontent_sha256\x18\x03 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x04 \x01(\r\x12\r\n\x05heads\x18\x05 \x01(\r\x12\x12\n\nica_layers\x18\x06 \x01(\r\x12\x13\n\x0b\x62\x63\x61s_layers\x18\x07 \x01(\r\x12\x16\n\x0e\x65ncoder_scores\x18\x08 \x01(\x08\x12\x18\n\x10\x65ncoder_channels\x18\t \x03(\r\x12(\n\x06limits\x18\n \x01(\x0b\x32\x18.makegnn.v1.ServerLimits\x12\x35\n\x08metadata\x18\x0b \x03(\x0b\x32#.makegnn.v1.ModelInfo.MetadataEntry\x12\x19\n\x11\x64\x65\x66\x61ult_threshold\x18\x0c \x01(\x02\x12\x1f\n\x17\x64\x65\x66\x61ult_prune_threshold\x18\r \x01(\x02\x12\x1f\n\x17\x64\x65\x66\x61ult_exit_confidence\x18\x0e \x01(\x02\x12\x10\n\x08rescorer\x18\x0f \x01(\x08\x12\"\n\x1a\x64\x65\x66\x61ult_rescored_threshold\x18\x10 \x01(\x02\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xac\x02\n\x07Matcher\x12<\n\x05Match\x12\x18.makegnn.v1.MatchRequest\x1a\x19.makegnn.v1.MatchResponse\x12L\n\x0bMatchStream\x12\x18.makegnn.v1.MatchRequest\x1a\x1f.makegnn.v1.MatchStreamResponse(\x01\x30\x01\x12M\n\x0eMatchOneToMany\x12\x1c.makegnn.v1.OneToManyRequest\x1a\x1d.makegnn.v1.OneToManyResponse\x12\x46\n\x0cGetModelInfo\x12\x1f.makegnn.v1.GetModelInfoRequest\x1a\x15.makegnn.v1.ModelInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -23,34 +23,34 @@ if _descriptor._USE_C_DESCRIPTORS == False:
   DESCRIPTOR._options = None
   _globals['_MODELINFO_METADATAENTRY']._options = None
   _globals['_MODELINFO_METADATAENTRY']._serialized_options = b'8\001'
-  _globals['_IMAGE']._serialized_start=40
-  _globals['_IMAGE']._serialized_end=164
-  _globals['_MATCHOPTIONS']._serialized_start=167
-  _globals['_MATCHOPTIONS']._serialized_end=535
-  _globals['_MATCHREQUEST']._serialized_start=538
-  _globals['_MATCHREQUEST']._serialized_end=677
-  _globals['_SAMPLEDINDICES']._serialized_start=679
-  _globals['_SAMPLEDINDICES']._serialized_end=731
-  _globals['_TIMING']._serialized_start=733
-  _globals['_TIMING']._serialized_end=799
-  _globals['_MATCHRESPONSE']._serialized_start=802
-  _globals['_MATCHRESPONSE']._serialized_end=1075
-  _globals['_ERROR']._serialized_start=1077
-  _globals['_ERROR']._serialized_end=1115
-  _globals['_MATCHSTREAMRESPONSE']._serialized_start=1117
-  _globals['_MATCHSTREAMRESPONSE']._serialized_end=1243
-  _globals['_ONETOMANYREQUEST']._serialized_start=1246
-  _globals['_ONETOMANYREQUEST']._serialized_end=1392
-  _globals['_ONETOMANYRESPONSE']._serialized_start=1394
-  _globals['_ONETOMANYRESPONSE']._serialized_end=1469
-  _globals['_GETMODELINFOREQUEST']._serialized_start=1471
-  _globals['_GETMODELINFOREQUEST']._serialized_end=1492
-  _globals['_SERVERLIMITS']._serialized_start=1495
-  _globals['_SERVERLIMITS']._serialized_end=1830
-  _globals['_MODELINFO']._serialized_start=1833
-  _globals['_MODELINFO']._serialized_end=2268
-  _globals['_MODELINFO_METADATAENTRY']._serialized_start=2221
-  _globals['_MODELINFO_METADATAENTRY']._serialized_end=2268
-  _globals['_MATCHER']._serialized_start=2271
-  _globals['_MATCHER']._serialized_end=2571
+  _globals['_IMAGE']._serialized_start=41
+  _globals['_IMAGE']._serialized_end=202
+  _globals['_MATCHOPTIONS']._serialized_start=205
+  _globals['_MATCHOPTIONS']._serialized_end=607
+  _globals['_MATCHREQUEST']._serialized_start=610
+  _globals['_MATCHREQUEST']._serialized_end=749
+  _globals['_SAMPLEDINDICES']._serialized_start=751
+  _globals['_SAMPLEDINDICES']._serialized_end=803
+  _globals['_TIMING']._serialized_start=805
+  _globals['_TIMING']._serialized_end=871
+  _globals['_MATCHRESPONSE']._serialized_start=874
+  _globals['_MATCHRESPONSE']._serialized_end=1165
+  _globals['_ERROR']._serialized_start=1167
+  _globals['_ERROR']._serialized_end=1205
+  _globals['_MATCHSTREAMRESPONSE']._serialized_start=1207
+  _globals['_MATCHSTREAMRESPONSE']._serialized_end=1333
+  _globals['_ONETOMANYREQUEST']._serialized_start=1336
+  _globals['_ONETOMANYREQUEST']._serialized_end=1482
+  _globals['_ONETOMANYRESPONSE']._serialized_start=1484
+  _globals['_ONETOMANYRESPONSE']._serialized_end=1559
+  _globals['_GETMODELINFOREQUEST']._serialized_start=1561
+  _globals['_GETMODELINFOREQUEST']._serialized_end=1582
+  _globals['_SERVERLIMITS']._serialized_start=1585
+  _globals['_SERVERLIMITS']._serialized_end=1920
+  _globals['_MODELINFO']._serialized_start=1923
+  _globals['_MODELINFO']._serialized_end=2412
+  _globals['_MODELINFO_METADATAENTRY']._serialized_start=2365
+  _globals['_MODELINFO_METADATAENTRY']._serialized_end=2412
+  _globals['_MATCHER']._serialized_start=2415
+  _globals['_MATCHER']._serialized_end=2715
 # @@protoc_insertion_point(module_scope)

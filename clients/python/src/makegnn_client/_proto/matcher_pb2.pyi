@@ -6,23 +6,27 @@ from typing import ClassVar as _ClassVar, Iterable as _Iterable, Mapping as _Map
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Image(_message.Message):
-    __slots__ = ("keypoints", "width", "height", "f32_le", "f16_le", "scores")
+    __slots__ = ("keypoints", "width", "height", "f32_le", "f16_le", "scores", "sizes", "orientations")
     KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
     HEIGHT_FIELD_NUMBER: _ClassVar[int]
     F32_LE_FIELD_NUMBER: _ClassVar[int]
     F16_LE_FIELD_NUMBER: _ClassVar[int]
     SCORES_FIELD_NUMBER: _ClassVar[int]
+    SIZES_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATIONS_FIELD_NUMBER: _ClassVar[int]
     keypoints: _containers.RepeatedScalarFieldContainer[float]
     width: float
     height: float
     f32_le: bytes
     f16_le: bytes
     scores: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., height: _Optional[float] = ..., f32_le: _Optional[bytes] = ..., f16_le: _Optional[bytes] = ..., scores: _Optional[_Iterable[float]] = ...) -> None: ...
+    sizes: _containers.RepeatedScalarFieldContainer[float]
+    orientations: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., height: _Optional[float] = ..., f32_le: _Optional[bytes] = ..., f16_le: _Optional[bytes] = ..., scores: _Optional[_Iterable[float]] = ..., sizes: _Optional[_Iterable[float]] = ..., orientations: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class MatchOptions(_message.Message):
-    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance", "prune_threshold", "exit_confidence")
+    __slots__ = ("threshold", "sinkhorn_iterations", "sampling_ratio", "k", "return_sampled_indices", "sinkhorn_tolerance", "prune_threshold", "exit_confidence", "rescore")
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_RATIO_FIELD_NUMBER: _ClassVar[int]
@@ -31,6 +35,7 @@ class MatchOptions(_message.Message):
     SINKHORN_TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     EXIT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    RESCORE_FIELD_NUMBER: _ClassVar[int]
     threshold: float
     sinkhorn_iterations: int
     sampling_ratio: float
@@ -39,7 +44,8 @@ class MatchOptions(_message.Message):
     sinkhorn_tolerance: float
     prune_threshold: float
     exit_confidence: float
-    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ..., prune_threshold: _Optional[float] = ..., exit_confidence: _Optional[float] = ...) -> None: ...
+    rescore: bool
+    def __init__(self, threshold: _Optional[float] = ..., sinkhorn_iterations: _Optional[int] = ..., sampling_ratio: _Optional[float] = ..., k: _Optional[int] = ..., return_sampled_indices: bool = ..., sinkhorn_tolerance: _Optional[float] = ..., prune_threshold: _Optional[float] = ..., exit_confidence: _Optional[float] = ..., rescore: bool = ...) -> None: ...
 
 class MatchRequest(_message.Message):
     __slots__ = ("id", "image0", "image1", "options")
@@ -72,7 +78,7 @@ class Timing(_message.Message):
     def __init__(self, queue_us: _Optional[int] = ..., compute_us: _Optional[int] = ..., batch_size: _Optional[int] = ...) -> None: ...
 
 class MatchResponse(_message.Message):
-    __slots__ = ("id", "matches0", "matches1", "scores0", "scores1", "matchability0", "matchability1", "sampled", "timing", "sinkhorn_iterations", "layers_run")
+    __slots__ = ("id", "matches0", "matches1", "scores0", "scores1", "matchability0", "matchability1", "sampled", "timing", "sinkhorn_iterations", "layers_run", "rescored")
     ID_FIELD_NUMBER: _ClassVar[int]
     MATCHES0_FIELD_NUMBER: _ClassVar[int]
     MATCHES1_FIELD_NUMBER: _ClassVar[int]
@@ -84,6 +90,7 @@ class MatchResponse(_message.Message):
     TIMING_FIELD_NUMBER: _ClassVar[int]
     SINKHORN_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     LAYERS_RUN_FIELD_NUMBER: _ClassVar[int]
+    RESCORED_FIELD_NUMBER: _ClassVar[int]
     id: str
     matches0: _containers.RepeatedScalarFieldContainer[int]
     matches1: _containers.RepeatedScalarFieldContainer[int]
@@ -95,7 +102,8 @@ class MatchResponse(_message.Message):
     timing: Timing
     sinkhorn_iterations: int
     layers_run: int
-    def __init__(self, id: _Optional[str] = ..., matches0: _Optional[_Iterable[int]] = ..., matches1: _Optional[_Iterable[int]] = ..., scores0: _Optional[_Iterable[float]] = ..., scores1: _Optional[_Iterable[float]] = ..., matchability0: _Optional[_Iterable[float]] = ..., matchability1: _Optional[_Iterable[float]] = ..., sampled: _Optional[_Iterable[_Union[SampledIndices, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., sinkhorn_iterations: _Optional[int] = ..., layers_run: _Optional[int] = ...) -> None: ...
+    rescored: bool
+    def __init__(self, id: _Optional[str] = ..., matches0: _Optional[_Iterable[int]] = ..., matches1: _Optional[_Iterable[int]] = ..., scores0: _Optional[_Iterable[float]] = ..., scores1: _Optional[_Iterable[float]] = ..., matchability0: _Optional[_Iterable[float]] = ..., matchability1: _Optional[_Iterable[float]] = ..., sampled: _Optional[_Iterable[_Union[SampledIndices, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., sinkhorn_iterations: _Optional[int] = ..., layers_run: _Optional[int] = ..., rescored: bool = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "message")
@@ -168,7 +176,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_keypoints_per_image: _Optional[int] = ..., max_batch_pairs: _Optional[int] = ..., max_batch_cost: _Optional[int] = ..., max_queued_keypoints: _Optional[int] = ..., max_queued_requests: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., workers: _Optional[int] = ..., threads_per_worker: _Optional[int] = ..., stream_window: _Optional[int] = ..., max_queue_delay_us: _Optional[int] = ..., max_sinkhorn_iterations: _Optional[int] = ..., max_references: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold", "default_prune_threshold", "default_exit_confidence")
+    __slots__ = ("name", "version", "content_sha256", "descriptor_dim", "heads", "ica_layers", "bcas_layers", "encoder_scores", "encoder_channels", "limits", "metadata", "default_threshold", "default_prune_threshold", "default_exit_confidence", "rescorer", "default_rescored_threshold")
     class MetadataEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -190,6 +198,8 @@ class ModelInfo(_message.Message):
     DEFAULT_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_PRUNE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_EXIT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    RESCORER_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_RESCORED_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     content_sha256: str
@@ -204,4 +214,6 @@ class ModelInfo(_message.Message):
     default_threshold: float
     default_prune_threshold: float
     default_exit_confidence: float
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ..., default_prune_threshold: _Optional[float] = ..., default_exit_confidence: _Optional[float] = ...) -> None: ...
+    rescorer: bool
+    default_rescored_threshold: float
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., content_sha256: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., heads: _Optional[int] = ..., ica_layers: _Optional[int] = ..., bcas_layers: _Optional[int] = ..., encoder_scores: bool = ..., encoder_channels: _Optional[_Iterable[int]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., default_threshold: _Optional[float] = ..., default_prune_threshold: _Optional[float] = ..., default_exit_confidence: _Optional[float] = ..., rescorer: bool = ..., default_rescored_threshold: _Optional[float] = ...) -> None: ...
