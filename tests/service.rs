@@ -678,7 +678,13 @@ async fn geometry_rescores_pairs_that_carry_it() {
     let rescorer = t.model.rescorer().expect("fixture rescorer");
     assert_eq!(info.default_rescored_threshold, rescorer.threshold());
     let image = |im: &common::CaseImage, geometry: bool| {
-        let img = image_f32(&im.keypoints, &im.descriptors, Some(&im.scores), im.width, im.height);
+        let img = image_f32(
+            &im.keypoints,
+            &im.descriptors,
+            Some(&im.scores),
+            im.width,
+            im.height,
+        );
         match (&im.geometry, geometry) {
             (Some((s, o)), true) => with_geometry(img, s, o),
             _ => img,
@@ -694,8 +700,14 @@ async fn geometry_rescores_pairs_that_carry_it() {
                 (a, b)
             } else {
                 (
-                    ImageInput { geometry: None, ..a },
-                    ImageInput { geometry: None, ..b },
+                    ImageInput {
+                        geometry: None,
+                        ..a
+                    },
+                    ImageInput {
+                        geometry: None,
+                        ..b
+                    },
                 )
             };
             let want = t

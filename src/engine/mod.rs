@@ -290,7 +290,10 @@ impl Model {
                     ));
                 }
                 if let Some(i) = v.iter().position(|v| !v.is_finite()) {
-                    return Err(EngineError::invalid(f(key), format!("value {i} is not finite")));
+                    return Err(EngineError::invalid(
+                        f(key),
+                        format!("value {i} is not finite"),
+                    ));
                 }
             }
             if let Some(i) = g.sizes.iter().position(|&v| v <= 0.0) {

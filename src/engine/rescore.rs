@@ -121,7 +121,9 @@ impl Rescorer {
         let (mu, sd, w) = (list("mu")?, list("sd")?, list("w")?);
         let n = cols.len();
         if n == 0 || mu.len() != n || sd.len() != n || w.len() != n {
-            return Err(bad(format!("cols, mu, sd and w need one value per column: {text}")));
+            return Err(bad(format!(
+                "cols, mu, sd and w need one value per column: {text}"
+            )));
         }
         let cols = cols
             .iter()
@@ -168,13 +170,7 @@ impl Rescorer {
     /// The rescored probability of each of image 0's candidate matches (`matches0[i] >= 0` with
     /// `scores0[i]` above the floor), written to `out` (0 elsewhere). Geometry slices are
     /// indexed like their image's keypoints (checked by the caller).
-    pub fn rescore(
-        &self,
-        matches0: &[i32],
-        scores0: &[f32],
-        g: [Geometry; 2],
-        out: &mut Vec<f32>,
-    ) {
+    pub fn rescore(&self, matches0: &[i32], scores0: &[f32], g: [Geometry; 2], out: &mut Vec<f32>) {
         out.clear();
         out.resize(matches0.len(), 0.0);
         let cand: Vec<(usize, usize)> = matches0

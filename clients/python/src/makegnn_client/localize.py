@@ -30,7 +30,7 @@ import numpy as np
 
 from . import pb
 from .client import Client, MatchResult, build_request, encode_image
-from .match_pairs import FeatureFile, _h5py
+from .match_pairs import FeatureFile
 from .reconstruct import _imports, rootsift
 
 
