@@ -315,7 +315,7 @@ fn rescoring_matches_reference() {
         opts.sinkhorn_tol = 0.0;
         let t = cases.f32s(&format!("{case}.opt.threshold"))[0];
         if t != r.threshold() {
-            (opts.threshold, opts.rescored_threshold) = (t, t);
+            (opts.threshold, opts.rescored_threshold) = (t, Some(t));
         }
         assert!(model.rescoring(&a, &b, &opts).unwrap());
         let out = model

@@ -692,9 +692,20 @@ async fn geometry_rescores_pairs_that_carry_it() {
     };
     for name in &cases.names {
         let imgs = [cases.input(name, 0), cases.input(name, 1)];
-        for (geometry, rescore) in [(true, None), (true, Some(false)), (false, None)] {
+        let cases = [
+            (true, None, None),
+            (true, Some(true), None),
+            (true, Some(false), None),
+            (false, None, None),
+            (true, None, Some(0.6)),
+            (false, None, Some(0.6)),
+        ];
+        for (geometry, rescore, threshold) in cases {
             let mut opts = t.model.default_options();
             opts.rescore = rescore;
+            if let Some(th) = threshold {
+                (opts.threshold, opts.rescored_threshold) = (th, Some(th));
+            }
             let (a, b) = (imgs[0].as_input(), imgs[1].as_input());
             let (a, b) = if geometry {
                 (a, b)
@@ -714,7 +725,7 @@ async fn geometry_rescores_pairs_that_carry_it() {
                 .model
                 .forward(&mut Workspace::default(), &a, &b, &opts)
                 .unwrap();
-            assert_eq!(want.rescored, geometry && rescore.is_none());
+            assert_eq!(want.rescored, geometry && rescore != Some(false));
             let r = c
                 .match_pair(proto::MatchRequest {
                     id: name.clone(),
@@ -722,12 +733,17 @@ async fn geometry_rescores_pairs_that_carry_it() {
                     image1: Some(image(&imgs[1], geometry)),
                     options: Some(proto::MatchOptions {
                         rescore,
+                        threshold,
                         ..Default::default()
                     }),
                 })
                 .await
                 .expect("match ok");
-            assert_same(&format!("{name} {geometry} {rescore:?}"), &r, &want);
+            let tag = format!("{name} {geometry} {rescore:?} {threshold:?}");
+            assert_same(&tag, &r, &want);
+            if let Some(th) = threshold {
+                assert!(r.scores0.iter().all(|&s| s == 0.0 || s > th), "{tag}");
+            }
         }
     }
     // Bad geometry, and rescoring required where it cannot run.

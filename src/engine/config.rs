@@ -139,8 +139,8 @@ pub struct MatchOptions {
     /// `Some(true)` requires it (`Model::rescoring`).
     pub rescore: Option<bool>,
     /// The threshold on the rescored probability when a pair is rescored (`threshold` applies
-    /// otherwise): the weights file's rescorer's calibrated one by default.
-    pub rescored_threshold: f32,
+    /// otherwise); `None` (the default): the weights file's rescorer's calibrated one.
+    pub rescored_threshold: Option<f32>,
 }
 
 /// Early exit: a point is confident when one entry of its row (image A) or column (image B) of
@@ -170,7 +170,7 @@ impl Default for MatchOptions {
             prune_threshold: 0.0,
             exit_confidence: 0.0,
             rescore: None,
-            rescored_threshold: 0.2,
+            rescored_threshold: None,
         }
     }
 }

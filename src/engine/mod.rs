@@ -180,15 +180,12 @@ impl Model {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightsError> {
         let (cfg, info, mut t) = weights::parse(bytes)?;
-        let mut defaults = MatchOptions::from_metadata(&info.metadata)?;
+        let defaults = MatchOptions::from_metadata(&info.metadata)?;
         let rescorer = info
             .metadata
             .get("rescorer")
             .map(|j| Rescorer::from_json(j))
             .transpose()?;
-        if let Some(r) = &rescorer {
-            defaults.rescored_threshold = r.threshold();
-        }
         let (dim, heads) = (cfg.descriptor_dim, cfg.heads);
         let encoder = Encoder::load(&mut t, dim, &cfg.encoder_channels, cfg.encoder_scores)?;
         let ica = (0..cfg.ica_layers)
@@ -229,7 +226,8 @@ impl Model {
     }
 
     /// The options a request starts from: `MatchOptions::default()` with the weights file's
-    /// calibrated `match_threshold` and its rescorer's threshold, if it has them.
+    /// calibrated `match_threshold`, `prune_threshold` and `exit_confidence`, if it has them (a
+    /// rescored pair's threshold defaults to the rescorer's own).
     pub fn default_options(&self) -> MatchOptions {
         self.defaults.clone()
     }
@@ -331,11 +329,18 @@ impl Model {
 
     /// Check the options.
     pub fn validate_options(&self, o: &MatchOptions) -> Result<(), EngineError> {
-        if !(MatchOptions::valid_threshold(o.threshold)
-            && MatchOptions::valid_threshold(o.rescored_threshold))
-        {
+        if !MatchOptions::valid_threshold(o.threshold) {
             return Err(EngineError::invalid(
                 "options.threshold",
+                "must lie in [0, 1]",
+            ));
+        }
+        if !o
+            .rescored_threshold
+            .is_none_or(MatchOptions::valid_threshold)
+        {
+            return Err(EngineError::invalid(
+                "options.rescored_threshold",
                 "must lie in [0, 1]",
             ));
         }
@@ -738,7 +743,7 @@ impl Model {
         if let Some((r, g)) = rescorer {
             let start = Instant::now();
             r.rescore(&asg.matches0, &asg.scores0, g, &mut ws.rescored);
-            let threshold = opts.rescored_threshold;
+            let threshold = opts.rescored_threshold.unwrap_or(r.threshold());
             asg.scores1.iter_mut().for_each(|v| *v = 0.0);
             asg.matches1.iter_mut().for_each(|v| *v = -1);
             for (i, &p) in ws.rescored.iter().enumerate() {

@@ -187,7 +187,8 @@ impl Rescorer {
         if cand.is_empty() {
             return;
         }
-        // Orientations in [0, 2 pi) first: an identity on OpenCV's angles.
+        // Orientations modulo 2 pi first, into [0, 2 pi] (2 pi itself only by rounding a tiny
+        // negative angle), so that their differences lie in [-2 pi, 2 pi] as `wrap` needs.
         let ori = |s: usize, k: usize| (g[s].orientations[k] as f64).rem_euclid(TAU);
         let size = |s: usize, k: usize| g[s].sizes[k] as f64;
         let d_ori: Vec<f64> = cand

@@ -249,7 +249,7 @@ pub fn decode_options(
     let Some(o) = o else { return Ok(opts) };
     if let Some(t) = o.threshold {
         opts.threshold = t;
-        opts.rescored_threshold = t;
+        opts.rescored_threshold = Some(t);
     }
     if o.rescore.is_some() {
         opts.rescore = o.rescore;

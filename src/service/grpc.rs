@@ -263,7 +263,7 @@ impl Shared {
             default_prune_threshold: self.model.default_options().prune_threshold,
             default_exit_confidence: self.model.default_options().exit_confidence,
             rescorer: self.model.rescorer().is_some(),
-            default_rescored_threshold: self.model.default_options().rescored_threshold,
+            default_rescored_threshold: self.model.rescorer().map_or(0.0, |r| r.threshold()),
         }
     }
 }

@@ -111,3 +111,11 @@ def test_keypoint_geometry_conventions():
     np.testing.assert_allclose(z4, [8.0, 3.0])
     np.testing.assert_allclose(z6, [8.0, 3.0], rtol=1e-6)
     np.testing.assert_allclose(o6, o4, atol=1e-6)
+    # an affine-adapted shape: COLMAP's scale is the mean of its column norms (2 and 6 here)
+    t = 0.3
+    aniso = np.array([[0.0, 0.0, 2 * math.cos(t), -6 * math.sin(t), 2 * math.sin(t), 6 * math.cos(t)]])
+    za, oa = keypoint_geometry(aniso, "colmap")
+    np.testing.assert_allclose(za, [8.0], rtol=1e-6)
+    np.testing.assert_allclose(oa, [t], atol=1e-6)
+    with pytest.raises(ValueError, match="no orientation"):
+        keypoint_geometry([cv2.KeyPoint(1.0, 2.0, 3.0, -1.0)])

@@ -269,9 +269,13 @@ def keypoint_geometry(keypoints: Any, convention: str = "opencv") -> Tuple[np.nd
 
     convention "opencv": a list of `cv2.KeyPoint` (size is the diameter; angle in degrees).
     "colmap": COLMAP / pycolmap keypoints, an (N, 4) array of (x, y, scale, orientation in
-    radians) or an (N, 6) array of (x, y, a11, a12, a21, a22) affine shapes; COLMAP's scale is
-    the detection's Gaussian sigma, half OpenCV's diameter."""
+    radians) or an (N, 6) array of (x, y, a11, a12, a21, a22) affine shapes (scale: the mean norm
+    of the shape's columns, orientation: atan2(a21, a11), as COLMAP computes them); COLMAP's
+    scale is the detection's Gaussian sigma, half OpenCV's diameter. Keypoints without an
+    orientation (OpenCV's angle -1) are refused."""
     if convention == "opencv":
+        if any(k.angle < 0 for k in keypoints):
+            raise ValueError("a keypoint has no orientation (angle -1): detect with orientations")
         sizes = np.array([k.size for k in keypoints], dtype=np.float32)
         oris = np.deg2rad(np.array([k.angle for k in keypoints], dtype=np.float64)).astype(np.float32)
         return sizes, oris
@@ -282,9 +286,9 @@ def keypoint_geometry(keypoints: Any, convention: str = "opencv") -> Tuple[np.nd
         raise ValueError(f"COLMAP keypoints must be (N, 4) or (N, 6), got shape {k.shape}")
     if k.shape[1] == 4:
         scale, ori = k[:, 2], k[:, 3]
-    else:
+    else:  # COLMAP's FeatureKeypoint::ComputeScale and ComputeOrientation
         a11, a12, a21, a22 = k[:, 2], k[:, 3], k[:, 4], k[:, 5]
-        scale = np.sqrt(np.abs(a11 * a22 - a12 * a21))
+        scale = (np.hypot(a11, a21) + np.hypot(a12, a22)) / 2
         ori = np.arctan2(a21, a11)
     return (2 * scale).astype(np.float32), ori.astype(np.float32)
 

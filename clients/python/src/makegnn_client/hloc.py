@@ -11,7 +11,7 @@ Inputs (a dict, as hloc's match_features.py builds it; batched B x ... or unbatc
                                 optional SIFT geometry (B, N) each: diameters in pixels as
                                 OpenCV's KeyPoint.size, orientations in radians
                                 (`makegnn_client.keypoint_geometry` converts OpenCV and COLMAP
-                                keypoints); sent unless conf["send_geometry"] is False, so a
+                                keypoints); sent when present unless conf["send_geometry"] is False, so a
                                 server whose weights carry a rescorer rescores the matches
 Outputs:
     matches0 (B, N0) int64 (-1: unmatched), matching_scores0 (B, N0) float32, and likewise

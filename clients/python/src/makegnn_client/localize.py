@@ -109,13 +109,18 @@ def query_image(kpts: np.ndarray, desc: np.ndarray, size, f16: bool) -> "pb.Imag
 
 
 def localize(client: Client, rec, feats: FeatureFile, name: str, kpts, desc, size, camera,
-             ref_names: Sequence[str], f16: bool = True) -> Tuple[Pose, Optional[dict]]:
+             ref_names: Sequence[str], f16: bool = True,
+             geometry: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Tuple[Pose, Optional[dict]]:
+    """`geometry`: the query's SIFT sizes and orientations; sent, with each reference's from the
+    features file where it has them, so a server with a rescorer rescores those pairs."""
     refs = []
     for n in ref_names:
         f = feats.get(n)
-        refs.append((f.keypoints, f.descriptors, f.size))
+        extra = (None, *f.geometry) if geometry is not None and f.geometry is not None else ()
+        refs.append((f.keypoints, f.descriptors, f.size, *extra))
+    query = (kpts, desc, size, *((None, *geometry) if geometry is not None else ()))
     t = time.perf_counter()
-    results = client.match_one_to_many((kpts, desc, size), refs, id=name, f16=f16)
+    results = client.match_one_to_many(query, refs, id=name, f16=f16)
     dt = time.perf_counter() - t
     p2d, p3d = correspondences(rec, ref_names, results, kpts)
     est = estimate(p2d, p3d, camera)
@@ -171,7 +176,7 @@ def leave_one_out(args) -> int:
             f = feats.get(name)
             ref_names = pick_references(rec, args.top, exclude=[name])
             pose, est = localize(client, rec, feats, name, f.keypoints, f.descriptors, f.size,
-                                 rec.cameras[im.camera_id], ref_names)
+                                 rec.cameras[im.camera_id], ref_names, geometry=f.geometry)
             row = asdict(pose)
             if est is not None:
                 rot, pos = pose_errors(est["cam_from_world"], im.cam_from_world())
@@ -228,7 +233,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     gray = cv2.imread(args.query, cv2.IMREAD_GRAYSCALE)
     if gray is None:
         raise SystemExit(f"{args.query}: not an image OpenCV can read")
-    kpts, desc, _, _, _ = rootsift(gray, args.num_keypoints)
+    kpts, desc, _, sizes, oris = rootsift(gray, args.num_keypoints)
     size = (gray.shape[1], gray.shape[0])
     cam = next(iter(rec.cameras.values()))
     if (cam.width, cam.height) != size:
@@ -236,7 +241,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ref_names = args.references or pick_references(rec, args.top)
     feats = FeatureFile(features)
     with Client(args.server, timeout=120.0) as client:
-        pose, _ = localize(client, rec, feats, os.path.basename(args.query), kpts, desc, size, cam, ref_names)
+        pose, _ = localize(client, rec, feats, os.path.basename(args.query), kpts, desc, size, cam, ref_names,
+                           geometry=(sizes, oris))
     feats.close()
     print(json.dumps(asdict(pose), indent=2))
     return 0 if pose.inliers else 1

@@ -90,6 +90,13 @@ def extract(image_dir: str, names: Sequence[str], path: str, n: int) -> None:
             if gray is None:
                 raise SystemExit(f"{os.path.join(image_dir, name)}: not an image OpenCV can read")
             k, d, s, sizes, oris = rootsift(gray, n)
+            if name in fd and "descriptors" in fd[name]:
+                # A file written before sizes and orientations were kept: add them only where the
+                # same keypoints come out again, since matches already written index them.
+                if np.array_equal(fd[name]["keypoints"][()], k):
+                    fd[name].create_dataset("sizes", data=sizes)
+                    fd[name].create_dataset("orientations", data=oris)
+                continue
             if name in fd:
                 del fd[name]
             g = fd.create_group(name)
