@@ -10,8 +10,9 @@ Match sets, per pair (the same keypoints and ground truth as `eval.py`):
                      a perfect matcher of these keypoints, the ceiling
   GT x ratio count   as many GT correspondences, drawn at random, as the ratio test finds correct
   NN + ratio 0.8, mutual NN, the served file (its default scoring: rescored when the file carries a
-                     rescorer, since SIFT sizes and orientations are sent), each as matched and
-                     keeping only its correct matches ("correct only")
+                     rescorer, since SIFT sizes and orientations are sent; with --thresholds also
+                     its answers thresholded higher), each as matched and keeping only its
+                     correct matches ("correct only")
 Prints AUC@3px per set and estimator, and paired differences with 95% bootstrap intervals over the
 pairs: the served file against each baseline, and the ceiling against mutual NN (the headroom
 above the strongest baseline). Needs the Python client (`pip install -e clients/python`).
@@ -40,13 +41,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--server", default="127.0.0.1:50051")
     ap.add_argument("--pairs", type=int, default=400)
+    ap.add_argument("--set", choices=["holdout", "val"], default="holdout",
+                    help="the held-out warps, or the validation pairs of the unseen photos "
+                    "(pick.py's; where a threshold may be chosen)")
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--resamples", type=int, default=2000)
+    ap.add_argument("--thresholds", default="",
+                    help="also the served matches above these scores (comma separated): the same "
+                    "answers thresholded higher, a diagnostic only (thresholds are calibrated on "
+                    "validation pairs, never here)")
     args = ap.parse_args()
     from makegnn_client import Client
 
     E.ESTIMATORS[:] = ESTIMATORS  # homography_metrics runs every estimator listed there
-    pairs = E.holdout_set(400, args.n)[: args.pairs]
+    if args.set == "val":
+        from geometry_consistency import val_pairs
+        pairs = val_pairs(args.pairs, args.n)
+    else:
+        pairs = E.holdout_set(400, args.n)[: args.pairs]
     rng = np.random.default_rng(0)
     sets: dict[str, list[dict]] = {}
     with Client(args.server, timeout=120.0) as client:
@@ -63,6 +75,8 @@ def main() -> None:
             matched = {"NN + ratio 0.8": E.nn_match(f0["desc"], f1["desc"], 0.8, False),
                        "mutual NN": E.nn_match(f0["desc"], f1["desc"], None, True),
                        served: r.matches0.astype(np.int64)}
+            for t in [float(x) for x in args.thresholds.split(",") if x]:
+                matched[f"{served} @ {t:g}"] = np.where(r.scores0 > t, r.matches0, -1).astype(np.int64)
             rows = {"GT": gt0}
             for name, m0 in matched.items():
                 i, j, err = E.match_errors(k0, k1, H, m0)
@@ -79,13 +93,20 @@ def main() -> None:
             for name, m0 in rows.items():
                 sets.setdefault(name, []).append(
                     corner_errors(p, m0) | {"matches": int((m0 >= 0).sum())})
-    print(f"{len(pairs)} held-out warps, {args.n} keypoints; served: {served}\n")
+    what = "validation pairs" if args.set == "val" else "held-out warps"
+    print(f"{len(pairs)} {what}, {args.n} keypoints; served: {served}\n")
     print("| match set | matches / pair | " + " | ".join(f"AUC@3px {label}" for _, label, *_
                                                        in ESTIMATORS) + " |")
     print("|---|---|" + "---|" * len(ESTIMATORS))
     for name, rs in sets.items():
         cells = [f"{100 * E.auc([r[key] for r in rs], [3.0])[0]:.1f}" for key, *_ in ESTIMATORS]
         print(f"| {name} | {np.mean([r['matches'] for r in rs]):.0f} | " + " | ".join(cells) + " |")
+    mean = {name: np.mean([E.auc([r[key] for r in sets[name]], [3.0])[0] for key, *_ in E.ESTIMATORS[:2]])
+            for name in sets
+            if name == served or (name.startswith(f"{served} @ ") and not name.endswith("only"))}
+    best = max(mean, key=lambda k: (mean[k], k))
+    print(f"\nhighest mean AUC@3px of RANSAC and USAC-MAGSAC among the served thresholds: {best} "
+          f"({100 * mean[best]:.1f})")
     boot = np.random.default_rng(1).integers(0, len(pairs), (args.resamples, len(pairs)))
 
     def delta(a: str, b: str, key: str) -> str:
@@ -96,9 +117,11 @@ def main() -> None:
 
     print("\n| difference | " + " | ".join(label for _, label, *_ in ESTIMATORS) + " |")
     print("|---|" + "---|" * len(ESTIMATORS))
+    extra = [s for s in sets if s.startswith(f"{served} @ ") and not s.endswith("correct only")]
     for a, b in ((served, "NN + ratio 0.8"), (served, "mutual NN"), ("GT", "mutual NN"),
                  ("GT", served), ("mutual NN, correct only", "mutual NN"),
-                 (f"{served}, correct only", served)):
+                 (f"{served}, correct only", served),
+                 *[(x, base) for x in extra for base in ("NN + ratio 0.8", "mutual NN")]):
         print(f"| {a} - {b} | " + " | ".join(delta(a, b, key) for key, *_ in ESTIMATORS) + " |")
 
 
