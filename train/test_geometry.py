@@ -79,3 +79,23 @@ def test_rescorer_fits_round_trips_and_rescores_only_candidates():
     p = R.rescore_pair(r, m0, s0, f, f)
     assert p[1] == 0 and p[2] == 0  # unmatched, and below rescore.FLOOR
     assert 0 < p[0] < 1 and 0 < p[3] < 1
+
+
+def test_attach_writes_the_rescorer_and_keeps_the_tensors(tmp_path):
+    import torch
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    src, out, js = tmp_path / "w.safetensors", tmp_path / "r.safetensors", tmp_path / "r.json"
+    tensors = {"a": torch.arange(6, dtype=torch.float16).reshape(2, 3), "b": torch.ones(4)}
+    save_file(tensors, str(src), metadata={"format": "makegnn", "model_version": "v1"})
+    r = R.Rescorer([0, 3], [0.0, 0.3], [1.0, 0.5], [1.5, -0.7], 0.2, threshold=0.3)
+    js.write_text(r.dumps())
+    R.attach(str(src), str(js), str(out), version="v1-rescored")
+    with safe_open(str(out), "pt") as f:
+        meta = f.metadata()
+        assert meta["format"] == "makegnn" and meta["model_version"] == "v1-rescored"
+        assert R.Rescorer.loads(meta["rescorer"]) == r
+        for k, v in tensors.items():
+            t = f.get_tensor(k)
+            assert t.dtype == v.dtype and torch.equal(t, v)
