@@ -132,6 +132,28 @@ def rescored_matcher(base: Matcher, rescorer, threshold: float) -> Matcher:
     return out
 
 
+def served_matcher(client) -> Matcher:
+    """A running `makegnn serve` (``makegnn_client.Client``) as a method: the features' SIFT
+    sizes and orientations are sent, so a file with a rescorer is rescored as served. Every
+    mutual candidate comes back with its score (request threshold 0), re-thresholded per table at
+    the server's default (``Matcher.threshold``: the rescored one when the file has a rescorer)."""
+    info = client.model_info()
+
+    def match(f0, f1):
+        geometry = {}
+        if "kscale" in f0 and "kscale" in f1:
+            geometry = dict(sizes0=f0["kscale"], orientations0=f0["kori"],
+                            sizes1=f1["kscale"], orientations1=f1["kori"])
+        r = client.match(f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
+                         threshold=0.0, **geometry)
+        out.rescored.append(r.rescored)
+        return r.matches0.astype(np.int64), r.scores0
+    out = Matcher(match, scored=True)
+    out.threshold = info.default_rescored_threshold if info.rescorer else info.default_threshold
+    out.info, out.rescored = info, []
+    return out
+
+
 def nn_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None,
              mutual: bool) -> np.ndarray:
     """Nearest neighbour of each row of desc0 in desc1 (unit RootSIFT rows, len(desc1) >= 2),
@@ -680,6 +702,9 @@ def main() -> None:
                     "a file's own rescorer (its `rescorer` metadata) is run so")
     ap.add_argument("--ransac-full", action="store_true",
                     help="also estimate with a RANSAC that runs all its iterations (RANSAC_FULL)")
+    ap.add_argument("--server", action="append", default=[], metavar="ADDR",
+                    help="also a running `makegnn serve` (the Rust engine), at its defaults, with "
+                    "SIFT sizes and orientations sent; needs the Python client")
     args = ap.parse_args()
     if args.ransac_full:
         ESTIMATORS.append(RANSAC_FULL)
@@ -703,6 +728,11 @@ def main() -> None:
             sys.exit(f"the weights files ask for different match thresholds {sorted(own)}: "
                      "pass --threshold")
         args.threshold = own.pop()
+    for addr in args.server:
+        from makegnn_client import Client
+
+        served = served_matcher(Client(addr, timeout=120.0))
+        methods[f"served {served.info.name} {served.info.version}"] = served
     pruned = {}
     for label, path in specs:
         model = load_any(path)

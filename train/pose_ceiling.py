@@ -62,21 +62,19 @@ def main() -> None:
     rng = np.random.default_rng(0)
     sets: dict[str, list[dict]] = {}
     with Client(args.server, timeout=120.0) as client:
-        info = client.model_info()
-        served = f"{info.name} {info.version}"
+        serve = E.served_matcher(client)
+        served = f"{serve.info.name} {serve.info.version}"
         for p in pairs:
             f0, f1 = p["f0"], p["f1"]
             k0, k1, H = f0["kpts"], f1["kpts"], p["H"]
             gt0, _ = D.ground_truth(k0, k1, H, f1["size"], f0["size"],
                                     np.ones(len(k0), bool), np.ones(len(k1), bool))
-            r = client.match(k0, f0["desc"], f0["size"], k1, f1["desc"], f1["size"],
-                             sizes0=f0["kscale"], orientations0=f0["kori"],
-                             sizes1=f1["kscale"], orientations1=f1["kori"])
+            m_srv, s_srv = serve(f0, f1)
             matched = {"NN + ratio 0.8": E.nn_match(f0["desc"], f1["desc"], 0.8, False),
                        "mutual NN": E.nn_match(f0["desc"], f1["desc"], None, True),
-                       served: r.matches0.astype(np.int64)}
+                       served: np.where(s_srv > serve.threshold, m_srv, -1)}
             for t in [float(x) for x in args.thresholds.split(",") if x]:
-                matched[f"{served} @ {t:g}"] = np.where(r.scores0 > t, r.matches0, -1).astype(np.int64)
+                matched[f"{served} @ {t:g}"] = np.where(s_srv > t, m_srv, -1)
             rows = {"GT": gt0}
             for name, m0 in matched.items():
                 i, j, err = E.match_errors(k0, k1, H, m0)

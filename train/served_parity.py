@@ -53,25 +53,23 @@ def main() -> None:
     found = {"reference": 0, "served": 0}
     truth = 0
     with Client(args.server, timeout=120.0) as client:
-        info = client.model_info()
-        if info.content_sha256 and info.version != meta.get("model_version"):
-            sys.exit(f"the server runs {info.version}, not {meta.get('model_version')}")
+        served = E.served_matcher(client)
+        if served.info.version != meta.get("model_version"):
+            sys.exit(f"the server runs {served.info.version}, not {meta.get('model_version')}")
         for p in pairs:
             f0, f1 = p["f0"], p["f1"]
             m_ref, s_ref = ref(f0, f1)
             m_ref = np.where(s_ref > threshold, m_ref, -1)
-            r = client.match(f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
-                             sizes0=f0["kscale"], orientations0=f0["kori"],
-                             sizes1=f1["kscale"], orientations1=f1["kori"])
-            if r.rescored != (rescorer is not None):
-                sys.exit(f"{p['name']}: served rescored={r.rescored}")
-            m_srv = r.matches0
+            m_srv, s_srv = served(f0, f1)
+            if served.rescored[-1] != (rescorer is not None):
+                sys.exit(f"{p['name']}: served rescored={served.rescored[-1]}")
+            m_srv = np.where(s_srv > served.threshold, m_srv, -1)
             both = (m_ref >= 0) & (m_ref == m_srv)
             agree += int(both.sum())
             only_ref += int(((m_ref >= 0) & ~both).sum())
             only_served += int(((m_srv >= 0) & ~both).sum())
             if both.any():
-                worst = max(worst, float(np.abs(s_ref[both] - r.scores0[both]).max()))
+                worst = max(worst, float(np.abs(s_ref[both] - s_srv[both]).max()))
             # eval.py's counting: precision by reprojection error, recall against the GT matches
             gt0, _ = D.ground_truth(f0["kpts"], f1["kpts"], p["H"], f1["size"], f0["size"],
                                     np.ones(len(f0["kpts"]), bool), np.ones(len(f1["kpts"]), bool))

@@ -389,8 +389,8 @@ impl Model {
         b: &ImageInput,
         opts: &MatchOptions,
     ) -> Result<bool, EngineError> {
-        let available = self.rescorer.is_some() && a.geometry.is_some() && b.geometry.is_some();
-        if opts.rescore == Some(true) && !available {
+        let stage = self.rescore_stage(a, b, opts);
+        if opts.rescore == Some(true) && stage.is_none() {
             let why = if self.rescorer.is_none() {
                 "this weights file carries no rescorer (ModelInfo.rescorer)"
             } else {
@@ -398,7 +398,21 @@ impl Model {
             };
             return Err(EngineError::invalid("options.rescore", why));
         }
-        Ok(available && opts.rescore != Some(false))
+        Ok(stage.is_some())
+    }
+
+    /// The rescorer and both images' geometry when a pair gets rescored (see
+    /// [`Model::rescoring`]).
+    fn rescore_stage<'a>(
+        &'a self,
+        a: &ImageInput<'a>,
+        b: &ImageInput<'a>,
+        opts: &MatchOptions,
+    ) -> Option<(&'a Rescorer, [Geometry<'a>; 2])> {
+        match (&self.rescorer, a.geometry, b.geometry) {
+            (Some(r), Some(g0), Some(g1)) if opts.rescore != Some(false) => Some((r, [g0, g1])),
+            _ => None,
+        }
     }
 
     /// Multiply-adds x 2 of one forward (attention, projections, MLPs, Sinkhorn).
@@ -522,10 +536,7 @@ impl Model {
         let dim = self.cfg.descriptor_dim;
         // With rescoring, the optimal matching hands over its candidates (mutual matches above
         // the rescorer's floor) and the request's threshold applies to the rescored probability.
-        let rescorer = match (&self.rescorer, a.geometry, b.geometry) {
-            (Some(r), Some(g0), Some(g1)) if opts.rescore != Some(false) => Some((r, [g0, g1])),
-            _ => None,
-        };
+        let rescorer = self.rescore_stage(a, b, opts);
         let net_opts;
         let opts = match rescorer {
             Some((r, _)) => {
