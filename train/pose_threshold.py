@@ -1,0 +1,165 @@
+"""Calibrate a served weights file's default thresholds for pose: on the validation pairs of the
+12 unseen photos (never the held-out warps or the dev sets), each kind of pair is swept over a
+grid of thresholds and the threshold with the highest mean homography AUC@3px of RANSAC and
+USAC-MAGSAC (`eval.py`'s estimators) is chosen, ties going to the lower threshold:
+
+    cargo run --release -- serve --weights weights/makegnn_rootsift.safetensors &
+    python train/pose_threshold.py --server 127.0.0.1:50051 --pairs 512 \\
+        --weights weights/makegnn_rootsift.safetensors --write OUT.safetensors --version V
+
+Two kinds of pair, two thresholds: pairs sent without SIFT geometry answer with the network's
+Sinkhorn scores (the file's `match_threshold`); pairs sent with it answer with the rescored scores
+(the `rescorer`'s threshold, at least its floor). Every mutual candidate comes back once per pair
+and kind (request threshold 0) and is re-thresholded per grid point. `--write` copies `--weights`
+with both chosen thresholds in its metadata (tensors unchanged). Needs the Python client
+(`pip install -e clients/python`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import eval as E  # noqa: E402
+import rescore as R  # noqa: E402
+
+KEYS = [key for key, *_ in E.ESTIMATORS]  # RANSAC and USAC-MAGSAC, as in eval.py
+
+
+def grid(spec: str) -> list[float]:
+    """``lo:hi:step`` (inclusive) or a comma-separated list."""
+    if ":" in spec:
+        lo, hi, step = (float(x) for x in spec.split(":"))
+        return [round(lo + i * step, 4) for i in range(int(round((hi - lo) / step)) + 1)]
+    return [float(x) for x in spec.split(",") if x]
+
+
+def mean_auc(rows: list[dict]) -> float:
+    return float(np.mean([E.auc([r[k] for r in rows], [3.0])[0] for k in KEYS]))
+
+
+def choose(table: dict[float, list[dict]]) -> float:
+    """The declared rule: the highest mean AUC@3px of the two estimators, ties to the lower."""
+    return max(table, key=lambda t: (round(mean_auc(table[t]), 12), -t))
+
+
+def write(weights: str, out: str, plain: float, rescored: float | None,
+          version: str | None) -> None:
+    """``weights`` with ``match_threshold`` = ``plain`` and the rescorer's threshold =
+    ``rescored`` (its other parameters kept); the tensors are copied unchanged."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(weights, "pt") as f:
+        meta = dict(f.metadata() or {})
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta["match_threshold"] = f"{plain:g}"
+    if rescored is not None:
+        if "rescorer" not in meta:
+            raise SystemExit(f"{weights} has no rescorer to set a threshold for")
+        r = json.loads(meta["rescorer"])
+        r["threshold"] = rescored
+        meta["rescorer"] = R.Rescorer.loads(json.dumps(r)).dumps()  # validated as the engine does
+    if version:
+        meta["model_version"] = version
+    save_file(tensors, out, metadata=meta)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--server", default="127.0.0.1:50051")
+    ap.add_argument("--pairs", type=int, default=512)
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--grid", default="0.2:0.95:0.05", help="lo:hi:step or a comma list")
+    ap.add_argument("--resamples", type=int, default=2000)
+    ap.add_argument("--weights", help="the served file (for --write)")
+    ap.add_argument("--write", metavar="OUT", help="write --weights with the chosen thresholds")
+    ap.add_argument("--version", default=None, help="the written file's model_version")
+    args = ap.parse_args()
+    if args.write and not args.weights:
+        raise SystemExit("--write needs --weights (the file the server runs)")
+    from geometry_consistency import val_pairs
+    from makegnn_client import Client
+
+    ts = grid(args.grid)
+    pairs = val_pairs(args.pairs, args.n)
+    kinds = {"without geometry": {}, "with geometry (rescored)": {}}
+    base: dict[str, list[dict]] = {}
+    with Client(args.server, timeout=120.0) as client:
+        info = client.model_info()
+        defaults = {"without geometry": info.default_threshold,
+                    "with geometry (rescored)": info.default_rescored_threshold}
+        floor = json.loads(info.rescorer)["floor"] if info.rescorer else None
+        if floor is None:
+            del kinds["with geometry (rescored)"]
+        for p in pairs:
+            f0, f1 = p["f0"], p["f1"]
+            answers = {"without geometry": client.match(
+                f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
+                threshold=0.0)}
+            if floor is not None:
+                answers["with geometry (rescored)"] = client.match(
+                    f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
+                    threshold=0.0, sizes0=f0["kscale"], orientations0=f0["kori"],
+                    sizes1=f1["kscale"], orientations1=f1["kori"])
+                if not answers["with geometry (rescored)"].rescored:
+                    raise SystemExit("the server did not rescore a pair sent with geometry")
+            for kind, r in answers.items():
+                m0, s0 = r.matches0.astype(np.int64), r.scores0
+                for t in sorted(set(ts) | {round(defaults[kind], 4)}):
+                    if kind != "without geometry" and t < floor:
+                        continue
+                    kinds[kind].setdefault(t, []).append(
+                        E.homography_metrics(p, np.where(s0 > t, m0, -1)))
+            for name, m0 in (("NN + ratio 0.8", E.nn_match(f0["desc"], f1["desc"], 0.8, False)),
+                             ("mutual NN", E.nn_match(f0["desc"], f1["desc"], None, True))):
+                base.setdefault(name, []).append(E.homography_metrics(p, m0))
+    print(f"{len(pairs)} validation pairs of the unseen photos, {args.n} keypoints; served: "
+          f"{info.name} {info.version}\n")
+    labels = [label for _, label, *_ in E.ESTIMATORS]
+    print("| pairs | threshold | matches / pair | precision | " +
+          " | ".join(f"AUC@3px {x}" for x in labels) + " | mean |")
+    print("|---|---|---|---|" + "---|" * (len(labels) + 1))
+
+    def row(kind: str, t: str, rs: list[dict]) -> str:
+        cells = [f"{100 * E.auc([r[k] for r in rs], [3.0])[0]:.1f}" for k in KEYS]
+        prec = 100 * sum(r["precision"] * r["matches"] for r in rs) / max(
+            1, sum(r["matches"] for r in rs))
+        return (f"| {kind} | {t} | {np.mean([r['matches'] for r in rs]):.0f} | {prec:.1f} | "
+                + " | ".join(cells) + f" | {100 * mean_auc(rs):.1f} |")
+    for name, rs in base.items():
+        print(row(name, "", rs))
+    chosen = {}
+    for kind, table in kinds.items():
+        chosen[kind] = choose({t: v for t, v in table.items() if t in ts})
+        for t, rs in sorted(table.items()):
+            mark = (" (chosen)" if t == chosen[kind] else "") + (
+                " (default)" if t == round(defaults[kind], 4) else "")
+            print(row(kind, f"{t:g}{mark}", rs))
+    boot = np.random.default_rng(1).integers(0, len(pairs), (args.resamples, len(pairs)))
+
+    def delta(a: list[dict], b: list[dict], key: str) -> str:
+        ea, eb = np.array([r[key] for r in a]), np.array([r[key] for r in b])
+        est = E.auc(ea, [3.0])[0] - E.auc(eb, [3.0])[0]
+        bs = np.array([E.auc(ea[ix], [3.0])[0] - E.auc(eb[ix], [3.0])[0] for ix in boot])
+        return E._interval(est, bs, signed=True)
+    print("\n| difference | " + " | ".join(labels) + " |")
+    print("|---|" + "---|" * len(labels))
+    for kind, table in kinds.items():
+        t, d = chosen[kind], round(defaults[kind], 4)
+        for other, rs in [(f"{kind} at {d:g}", table[d])] + list(base.items()):
+            print(f"| {kind} at {t:g} - {other} | "
+                  + " | ".join(delta(table[t], rs, k) for k in KEYS) + " |")
+    print("\nchosen: " + ", ".join(f"{k} {v:g}" for k, v in chosen.items()))
+    if args.write:
+        write(args.weights, args.write, chosen["without geometry"],
+              chosen.get("with geometry (rescored)"), args.version)
+        print(f"wrote {args.write}")
+
+
+if __name__ == "__main__":
+    main()
