@@ -92,7 +92,10 @@ class Rescorer:
     @staticmethod
     def loads(text: str) -> "Rescorer":
         d = json.loads(text)
-        d.pop("features", None)
+        names = d.pop("features", None)
+        if names is not None and list(names) != [FEATURES[c] for c in d["cols"]]:
+            raise ValueError(f"features {names} do not name columns {d['cols']} as "
+                             f"{[FEATURES[c] for c in d['cols']]}")
         return Rescorer(**d)
 
 

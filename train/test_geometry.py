@@ -1,8 +1,10 @@
 """geometry_consistency.py's local rotation and scale of a homography; rescore.py's angle
 helpers, consistency features and rescorer."""
+import json
 import math
 
 import numpy as np
+import pytest
 
 import geometry_consistency as G
 import rescore as R
@@ -99,3 +101,36 @@ def test_attach_writes_the_rescorer_and_keeps_the_tensors(tmp_path):
         for k, v in tensors.items():
             t = f.get_tensor(k)
             assert t.dtype == v.dtype and torch.equal(t, v)
+
+
+def test_loads_refuses_features_that_do_not_name_the_columns():
+    r = R.Rescorer([0, 3], [0.0, 0.3], [1.0, 0.5], [1.5, -0.7], 0.2, threshold=0.3)
+    d = json.loads(r.dumps())
+    assert d["features"] == ["logit", "orientation_error"]
+    d["features"] = ["logit", "scale_error"]
+    with pytest.raises(ValueError):
+        R.Rescorer.loads(json.dumps(d))
+
+
+def test_pose_threshold_grid_rule_and_write(tmp_path):
+    import torch
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    import pose_threshold as P
+
+    assert P.grid("0.2:0.3:0.05") == [0.2, 0.25, 0.3] and P.grid("0.4,0.8") == [0.4, 0.8]
+    good, bad = {"err": 0.5, "err_magsac": 0.5}, {"err": 2.5, "err_magsac": 2.5}
+    table = {0.2: [bad, bad], 0.4: [good, bad], 0.6: [good, bad], 0.8: [bad, good]}
+    assert P.choose(table) == 0.4  # the best mean AUC, ties to the lower threshold
+    src, out = tmp_path / "w.safetensors", tmp_path / "o.safetensors"
+    r = R.Rescorer([0, 3], [0.0, 0.3], [1.0, 0.5], [1.5, -0.7], 0.2, threshold=0.3)
+    tensors = {"a": torch.arange(6, dtype=torch.float16)}
+    save_file(tensors, str(src), metadata={"match_threshold": "0.38", "rescorer": r.dumps()})
+    P.write(str(src), str(out), 0.45, 0.8, "v2")
+    with safe_open(str(out), "pt") as f:
+        meta = f.metadata()
+        assert torch.equal(f.get_tensor("a"), tensors["a"])
+    assert meta["match_threshold"] == "0.45" and meta["model_version"] == "v2"
+    assert R.Rescorer.loads(meta["rescorer"]) == R.Rescorer(
+        [0, 3], [0.0, 0.3], [1.0, 0.5], [1.5, -0.7], 0.2, threshold=0.8)

@@ -133,6 +133,25 @@ impl Rescorer {
             })
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| bad(format!("columns must lie in 0..{}: {text}", FEATURES.len())))?;
+        // `features`, where present, names each column; a name other than the engine's for that
+        // column means the file was fitted on features this engine does not compute.
+        if let Some(names) = v.get("features") {
+            let names = names
+                .as_array()
+                .and_then(|a| {
+                    a.iter()
+                        .map(serde_json::Value::as_str)
+                        .collect::<Option<Vec<_>>>()
+                })
+                .ok_or_else(|| bad(format!("`features` is not a list of names in {text}")))?;
+            let want: Vec<&str> = cols.iter().map(|&c| FEATURES[c]).collect();
+            if names != want {
+                return Err(bad(format!(
+                    "`features` {names:?} do not name columns {cols:?}, which this engine \
+                     computes as {want:?}: {text}"
+                )));
+            }
+        }
         if sd.iter().any(|&s| s <= 0.0) {
             return Err(bad(format!("every sd must be positive: {text}")));
         }
@@ -261,7 +280,8 @@ mod tests {
     #[test]
     fn parses_and_checks_json() {
         let ok = r#"{"cols": [0, 3], "mu": [0, 0], "sd": [1, 2], "w": [1, -1], "b": 0.5,
-            "threshold": 0.3, "consensus": 0.5, "floor": 0.2, "features": ["logit", "x"]}"#;
+            "threshold": 0.3, "consensus": 0.5, "floor": 0.2,
+            "features": ["logit", "orientation_error"]}"#;
         let r = Rescorer::from_json(ok).unwrap();
         assert_eq!(r.cols, vec![0, 3]);
         assert_eq!(r.threshold(), 0.3);
@@ -271,6 +291,8 @@ mod tests {
             r#"{"cols": [0], "mu": [0], "sd": [0], "w": [1], "b": 0, "threshold": 0.3, "consensus": 0.5, "floor": 0.2}"#,
             r#"{"cols": [0], "mu": [0], "sd": [1], "w": [1], "b": 0, "threshold": 1.3, "consensus": 0.5, "floor": 0.2}"#,
             r#"{"cols": [0], "mu": [0], "sd": [1], "w": [1], "threshold": 0.3, "consensus": 0.5, "floor": 0.2}"#,
+            r#"{"cols": [0], "mu": [0], "sd": [1], "w": [1], "b": 0, "threshold": 0.3, "consensus": 0.5, "floor": 0.2, "features": ["scale_error"]}"#,
+            r#"{"cols": [0], "mu": [0], "sd": [1], "w": [1], "b": 0, "threshold": 0.3, "consensus": 0.5, "floor": 0.2, "features": "logit"}"#,
             "not json",
         ] {
             assert!(Rescorer::from_json(bad).is_err(), "{bad}");
