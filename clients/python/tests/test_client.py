@@ -207,6 +207,21 @@ def test_match_many_unordered_dicts_and_errors(client):
     assert list(client.match_many([])) == []
 
 
+def test_match_many_options_reach_request_messages(client):
+    from makegnn_client import build_request
+
+    pair = synthetic_pair(n=24, extra=4, seed=7)
+    top = client.match(*pair, threshold=0.0)
+    cut = float(np.median(top.scores0[top.matches0 >= 0]))
+    want = client.match(*pair, threshold=cut)
+    assert 0 < want.num_matches < top.num_matches
+    plain = build_request(*pair, id="a")
+    own = build_request(*pair, id="b", threshold=0.0)  # a message's own option wins
+    out = dict(client.match_many([plain, own], threshold=cut))
+    assert np.array_equal(out[0].matches0, want.matches0)
+    assert np.array_equal(out[1].matches0, top.matches0)
+
+
 def test_match_many_stops_early(client):
     it = client.match_many((synthetic_pair(n=8, seed=i) for i in range(10_000)), window=4)
     first = [next(it) for _ in range(3)]

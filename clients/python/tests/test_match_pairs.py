@@ -197,6 +197,22 @@ def test_two_replicas_write_what_hloc_reads(replicas, feats, tmp_path):
     assert rc == 0
 
 
+def test_threshold_reaches_the_server(replicas, feats, tmp_path):
+    a, _ = replicas
+    pairs = exhaustive(names_of(feats))[:4]
+    pairs_file = tmp_path / "pairs.txt"
+    write_pairs(pairs_file, pairs)
+    counts = {}
+    for t in ("0.05", "0.95"):
+        out = tmp_path / f"matches_{t}.h5"
+        assert main(["--features", feats, "--pairs", str(pairs_file), "--matches", str(out),
+                     "--server", a.address, "--no-progress", "--threshold", t]) == 0
+        counts[t] = sum(len(hloc_get_matches(out, x, y)[0]) for x, y in pairs)
+        for x, y in pairs:
+            assert np.all(hloc_get_matches(out, x, y)[1] > float(t) - 1e-3)
+    assert counts["0.95"] < counts["0.05"]
+
+
 def test_fan_out_spreads_and_rerun_computes_nothing(replicas, feats, tmp_path):
     a, b = replicas
     pairs = exhaustive(names_of(feats))

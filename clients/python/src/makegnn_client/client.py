@@ -348,6 +348,11 @@ def _pair_request(pair: Any, index: int, f16: bool, options: Mapping[str, Any]) 
         req.CopyFrom(pair)
         if not req.id:
             req.id = str(index)
+        merged = encode_options(options)
+        if merged is not None:  # the call's options, under those the request sets itself
+            if req.HasField("options"):
+                merged.MergeFrom(req.options)
+            req.options.CopyFrom(merged)
         return req
     if isinstance(pair, Mapping):
         missing = [k for k in _PAIR_KEYS if k not in pair]
@@ -622,7 +627,8 @@ class Client:
 
         pairs: an iterable (read lazily, so it may be a generator over thousands of pairs) of
             (kpts0, desc0, size0, kpts1, desc1, size1) tuples, dicts with those keys (plus
-            optional id, keypoint_scores0/1 and per-pair options), or MatchRequest messages.
+            optional id, keypoint_scores0/1 and per-pair options), or MatchRequest messages (the
+            call's options fill in those a message leaves unset).
         window: most requests in flight at once (default: twice the server's stream_window).
             Memory stays bounded by the window, also with ordered=True.
         ordered: yield in input order (default) or as answers arrive.
