@@ -93,7 +93,7 @@ def main() -> None:
         info = client.model_info()
         defaults = {"without geometry": info.default_threshold,
                     "with geometry (rescored)": info.default_rescored_threshold}
-        floor = json.loads(info.rescorer)["floor"] if info.rescorer else None
+        floor = json.loads(info.metadata["rescorer"])["floor"] if info.rescorer else None
         if floor is None:
             del kinds["with geometry (rescored)"]
         for p in pairs:

@@ -110,9 +110,11 @@ def query_image(kpts: np.ndarray, desc: np.ndarray, size, f16: bool) -> "pb.Imag
 
 def localize(client: Client, rec, feats: FeatureFile, name: str, kpts, desc, size, camera,
              ref_names: Sequence[str], f16: bool = True,
-             geometry: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Tuple[Pose, Optional[dict]]:
+             geometry: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+             threshold: Optional[float] = None) -> Tuple[Pose, Optional[dict]]:
     """`geometry`: the query's SIFT sizes and orientations; sent, with each reference's from the
-    features file where it has them, so a server with a rescorer rescores those pairs."""
+    features file where it has them, so a server with a rescorer rescores those pairs.
+    `threshold`: the match threshold (None: the model's default)."""
     refs = []
     for n in ref_names:
         f = feats.get(n)
@@ -120,7 +122,7 @@ def localize(client: Client, rec, feats: FeatureFile, name: str, kpts, desc, siz
         refs.append((f.keypoints, f.descriptors, f.size, *extra))
     query = (kpts, desc, size, *((None, *geometry) if geometry is not None else ()))
     t = time.perf_counter()
-    results = client.match_one_to_many(query, refs, id=name, f16=f16)
+    results = client.match_one_to_many(query, refs, id=name, f16=f16, threshold=threshold)
     dt = time.perf_counter() - t
     p2d, p3d = correspondences(rec, ref_names, results, kpts)
     est = estimate(p2d, p3d, camera)
@@ -176,7 +178,8 @@ def leave_one_out(args) -> int:
             f = feats.get(name)
             ref_names = pick_references(rec, args.top, exclude=[name])
             pose, est = localize(client, rec, feats, name, f.keypoints, f.descriptors, f.size,
-                                 rec.cameras[im.camera_id], ref_names, geometry=f.geometry)
+                                 rec.cameras[im.camera_id], ref_names, geometry=f.geometry,
+                                 threshold=args.threshold)
             row = asdict(pose)
             if est is not None:
                 rot, pos = pose_errors(est["cam_from_world"], im.cam_from_world())
@@ -220,6 +223,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--references", nargs="+", help="reference image names (default: --top of the model)")
     ap.add_argument("--top", type=int, default=16, help="references chosen by the number of 3D points they see")
     ap.add_argument("--num-keypoints", type=int, default=2048)
+    ap.add_argument("--threshold", type=float, help="match threshold (default: the model's)")
     ap.add_argument("--leave-one-out", action="store_true", help="localize every registered image against the others")
     ap.add_argument("--compare-single", action="store_true", help="also time K separate Match calls (with --leave-one-out)")
     ap.add_argument("--json", help="write the per-query results and the summary here")
@@ -242,7 +246,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     feats = FeatureFile(features)
     with Client(args.server, timeout=120.0) as client:
         pose, _ = localize(client, rec, feats, os.path.basename(args.query), kpts, desc, size, cam, ref_names,
-                           geometry=(sizes, oris))
+                           geometry=(sizes, oris), threshold=args.threshold)
     feats.close()
     print(json.dumps(asdict(pose), indent=2))
     return 0 if pose.inliers else 1
