@@ -9,7 +9,8 @@ USAC-MAGSAC (`eval.py`'s estimators) is chosen, ties going to the lower threshol
 
 Two kinds of pair, two thresholds: pairs sent without SIFT geometry answer with the network's
 Sinkhorn scores (the file's `match_threshold`); pairs sent with it answer with the rescored scores
-(the `rescorer`'s threshold, at least its floor). Every mutual candidate comes back once per pair
+(the `rescorer`'s threshold; its candidates are the network's matches above its floor). Every
+mutual candidate comes back once per pair
 and kind (request threshold 0) and is re-thresholded per grid point. `--write` copies `--weights`
 with both chosen thresholds in its metadata (tensors unchanged). Needs the Python client
 (`pip install -e clients/python`).
@@ -63,7 +64,7 @@ def write(weights: str, out: str, plain: float, rescored: float | None,
             raise SystemExit(f"{weights} has no rescorer to set a threshold for")
         r = json.loads(meta["rescorer"])
         r["threshold"] = rescored
-        meta["rescorer"] = R.Rescorer.loads(json.dumps(r)).dumps()  # validated as the engine does
+        meta["rescorer"] = R.Rescorer.loads(json.dumps(r)).dumps()  # parsed by the reference
     if version:
         meta["model_version"] = version
     save_file(tensors, out, metadata=meta)
@@ -82,10 +83,12 @@ def main() -> None:
     args = ap.parse_args()
     if args.write and not args.weights:
         raise SystemExit("--write needs --weights (the file the server runs)")
+    ts = grid(args.grid)
+    if not ts or not all(0.0 <= t <= 1.0 for t in ts):
+        raise SystemExit(f"--grid {args.grid!r}: give thresholds in [0, 1]")
     from geometry_consistency import val_pairs
     from makegnn_client import Client
 
-    ts = grid(args.grid)
     pairs = val_pairs(args.pairs, args.n)
     kinds = {"without geometry": {}, "with geometry (rescored)": {}}
     base: dict[str, list[dict]] = {}
@@ -93,15 +96,20 @@ def main() -> None:
         info = client.model_info()
         defaults = {"without geometry": info.default_threshold,
                     "with geometry (rescored)": info.default_rescored_threshold}
-        floor = json.loads(info.metadata["rescorer"])["floor"] if info.rescorer else None
-        if floor is None:
+        if args.write:
+            from safetensors import safe_open
+            with safe_open(args.weights, "pt") as f:
+                sha = (f.metadata() or {}).get("tensors_sha256")
+            if sha != info.metadata.get("tensors_sha256"):
+                raise SystemExit(f"{args.weights} is not the file the server runs (tensors_sha256)")
+        if not info.rescorer:
             del kinds["with geometry (rescored)"]
         for p in pairs:
             f0, f1 = p["f0"], p["f1"]
             answers = {"without geometry": client.match(
                 f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
                 threshold=0.0)}
-            if floor is not None:
+            if info.rescorer:
                 answers["with geometry (rescored)"] = client.match(
                     f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
                     threshold=0.0, sizes0=f0["kscale"], orientations0=f0["kori"],
@@ -111,8 +119,6 @@ def main() -> None:
             for kind, r in answers.items():
                 m0, s0 = r.matches0.astype(np.int64), r.scores0
                 for t in sorted(set(ts) | {round(defaults[kind], 4)}):
-                    if kind != "without geometry" and t < floor:
-                        continue
                     kinds[kind].setdefault(t, []).append(
                         E.homography_metrics(p, np.where(s0 > t, m0, -1)))
             for name, m0 in (("NN + ratio 0.8", E.nn_match(f0["desc"], f1["desc"], 0.8, False)),

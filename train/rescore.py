@@ -92,6 +92,10 @@ class Rescorer:
     @staticmethod
     def loads(text: str) -> "Rescorer":
         d = json.loads(text)
+        cols = d.get("cols")
+        if not (isinstance(cols, list) and cols and all(
+                isinstance(c, int) and 0 <= c < len(FEATURES) for c in cols)):
+            raise ValueError(f"cols {cols!r}: a list of columns in 0..{len(FEATURES) - 1}")
         names = d.pop("features", None)
         if names is not None and list(names) != [FEATURES[c] for c in d["cols"]]:
             raise ValueError(f"features {names} do not name columns {d['cols']} as "

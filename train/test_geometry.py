@@ -110,6 +110,9 @@ def test_loads_refuses_features_that_do_not_name_the_columns():
     d["features"] = ["logit", "scale_error"]
     with pytest.raises(ValueError):
         R.Rescorer.loads(json.dumps(d))
+    for cols in ([0, 5], [-1, 3], [0.0, 3], None):
+        with pytest.raises(ValueError):
+            R.Rescorer.loads(json.dumps(json.loads(r.dumps()) | {"cols": cols}))
 
 
 def test_pose_threshold_grid_rule_and_write(tmp_path):

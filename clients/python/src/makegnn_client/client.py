@@ -628,7 +628,8 @@ class Client:
         pairs: an iterable (read lazily, so it may be a generator over thousands of pairs) of
             (kpts0, desc0, size0, kpts1, desc1, size1) tuples, dicts with those keys (plus
             optional id, keypoint_scores0/1 and per-pair options), or MatchRequest messages (the
-            call's options fill in those a message leaves unset).
+            call's options fill in those a message leaves unset; return_sampled_indices, a plain
+            bool, is on where either sets it).
         window: most requests in flight at once (default: twice the server's stream_window).
             Memory stays bounded by the window, also with ordered=True.
         ordered: yield in input order (default) or as answers arrive.

@@ -143,10 +143,12 @@ def pose_errors(est_cfw, true_cfw) -> Tuple[float, float]:
     return ang, float(np.linalg.norm(c_est - c_true))
 
 
-def time_single_calls(client: Client, query, refs, f16: bool) -> Tuple[float, float, int, int]:
+def time_single_calls(client: Client, query, refs, f16: bool,
+                      threshold: Optional[float] = None) -> Tuple[float, float, int, int]:
     """(seconds for K sequential Match calls, seconds for K concurrent ones, bytes of the K
     MatchRequests, bytes of the one OneToManyRequest)."""
-    reqs = [build_request(*query, *r, id=f"s{k}", f16=f16) for k, r in enumerate(refs)]
+    reqs = [build_request(*query, *r, id=f"s{k}", f16=f16, threshold=threshold)
+            for k, r in enumerate(refs)]
     t = time.perf_counter()
     for r in reqs:
         client.match_request(r)
@@ -186,7 +188,8 @@ def leave_one_out(args) -> int:
                 row.update(rotation_error_deg=rot, position_error_rel=pos / scale)
             if args.compare_single:
                 refs = [(feats.get(n).keypoints, feats.get(n).descriptors, feats.get(n).size) for n in ref_names]
-                seq, par, single_bytes, one_bytes = time_single_calls(client, (f.keypoints, f.descriptors, f.size), refs, True)
+                seq, par, single_bytes, one_bytes = time_single_calls(client, (f.keypoints, f.descriptors, f.size), refs, True,
+                                                                        args.threshold)
                 row.update(sequential_seconds=seq, concurrent_seconds=par, single_bytes=single_bytes, one_bytes=one_bytes)
             rows.append(row)
             err = (f"rotation {row['rotation_error_deg']:.2f} deg, position {100 * row['position_error_rel']:.2f}% of depth"
