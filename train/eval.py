@@ -132,24 +132,27 @@ def rescored_matcher(base: Matcher, rescorer, threshold: float) -> Matcher:
     return out
 
 
-def served_matcher(client) -> Matcher:
+def served_matcher(client, geometry: bool = True) -> Matcher:
     """A running `makegnn serve` (``makegnn_client.Client``) as a method: the features' SIFT
-    sizes and orientations are sent, so a file with a rescorer is rescored as served. Every
-    mutual candidate comes back with its score (request threshold 0), re-thresholded per table at
-    the server's default (``Matcher.threshold``: the rescored one when the file has a rescorer)."""
+    sizes and orientations are sent (unless ``geometry`` is false), so a file with a rescorer is
+    rescored as served. Every mutual candidate comes back with its score (request threshold 0),
+    re-thresholded per table at the server's default (``Matcher.threshold``: the rescored one
+    when the file has a rescorer and geometry is sent)."""
     info = client.model_info()
 
     def match(f0, f1):
         geometry = {}
-        if "kscale" in f0 and "kscale" in f1:
+        if send and "kscale" in f0 and "kscale" in f1:
             geometry = dict(sizes0=f0["kscale"], orientations0=f0["kori"],
                             sizes1=f1["kscale"], orientations1=f1["kori"])
         r = client.match(f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
                          threshold=0.0, **geometry)
         out.rescored.append(r.rescored)
         return r.matches0.astype(np.int64), r.scores0
+    send = geometry
     out = Matcher(match, scored=True)
-    out.threshold = info.default_rescored_threshold if info.rescorer else info.default_threshold
+    out.threshold = (info.default_rescored_threshold if info.rescorer and send
+                     else info.default_threshold)
     out.info, out.rescored = info, []
     return out
 
@@ -267,14 +270,33 @@ def match_errors(k0: np.ndarray, k1: np.ndarray, H: np.ndarray,
     return i, j, np.maximum(np.linalg.norm(a - p1, axis=1), np.linalg.norm(b - p0, axis=1))
 
 
+def gt_matches(pair: dict) -> np.ndarray:
+    """A homography pair's ground-truth matches of image 0 (``data.ground_truth`` over every
+    keypoint), computed once per pair dict and kept in it as ``gt0``: every metric of every method
+    and threshold reads the same array."""
+    if "gt0" not in pair:
+        k0, k1 = pair["f0"]["kpts"], pair["f1"]["kpts"]
+        pair["gt0"] = D.ground_truth(k0, k1, pair["H"], pair["f1"]["size"], pair["f0"]["size"],
+                                     np.ones(len(k0), bool), np.ones(len(k1), bool))[0]
+    return pair["gt0"]
+
+
+def auc_difference(a: list[dict], b: list[dict], key: str, boot: np.ndarray) -> str:
+    """AUC@3px of the corner errors ``key`` of rows ``a`` minus rows ``b`` (paired by pair), with
+    the 95% interval over the resampled pair indices ``boot``."""
+    ea, eb = np.array([r[key] for r in a]), np.array([r[key] for r in b])
+    est = auc(ea, [3.0])[0] - auc(eb, [3.0])[0]
+    bs = np.array([auc(ea[ix], [3.0])[0] - auc(eb[ix], [3.0])[0] for ix in boot])
+    return _interval(est, bs, signed=True)
+
+
 def homography_metrics(pair: dict, m0: np.ndarray) -> dict:
     k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
     i, j, err = match_errors(k0, k1, H, m0)
     p0, p1 = k0[i].astype(np.float64), k1[j].astype(np.float64)
     correct = err < D.MATCH_PX
     wrong_bands = np.histogram(err[~correct], WRONG_BANDS)[0]
-    gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
-                            np.ones(len(k0), bool), np.ones(len(k1), bool))
+    gt0 = gt_matches(pair)
     n_gt = int((gt0 >= 0).sum())
     recall = float(((m0 == gt0) & (gt0 >= 0)).sum()) / max(1, n_gt)
     w, h = pair["f0"]["size"]
@@ -380,8 +402,7 @@ def threshold_counts(pair: dict, m0: np.ndarray, s0: np.ndarray) -> tuple[np.nda
     matches whose score exceeds t, for every t of CURVE_GRID."""
     k0, k1, H = pair["f0"]["kpts"], pair["f1"]["kpts"], pair["H"]
     i, j, err = match_errors(k0, k1, H, m0)
-    gt0, _ = D.ground_truth(k0, k1, H, pair["f1"]["size"], pair["f0"]["size"],
-                            np.ones(len(k0), bool), np.ones(len(k1), bool))
+    gt0 = gt_matches(pair)
     passed = s0[i][None, :] > CURVE_GRID[:, None]
     matches = passed.sum(1)
     correct = (passed & (err < D.MATCH_PX)[None, :]).sum(1)

@@ -57,6 +57,16 @@ def file_metadata(path: str) -> dict[str, str]:
         return f.metadata() or {}
 
 
+def copy_with_metadata(path: str, out: str, update: dict[str, str]) -> None:
+    """Write ``path``'s tensors unchanged to ``out`` with its metadata updated by ``update``."""
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as f:
+        meta = dict(f.metadata() or {})
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    save_file(tensors, out, metadata=meta | update)
+
+
 def default_threshold(path: str) -> float:
     """The match threshold a weights file asks for (`match_threshold` metadata, calibrated on
     validation by train/pick.py), else DEFAULT_THRESHOLD; the Rust engine reads the same."""

@@ -67,8 +67,7 @@ def main() -> None:
         for p in pairs:
             f0, f1 = p["f0"], p["f1"]
             k0, k1, H = f0["kpts"], f1["kpts"], p["H"]
-            gt0, _ = D.ground_truth(k0, k1, H, f1["size"], f0["size"],
-                                    np.ones(len(k0), bool), np.ones(len(k1), bool))
+            gt0 = E.gt_matches(p)
             m_srv, s_srv = serve(f0, f1)
             matched = {"NN + ratio 0.8": E.nn_match(f0["desc"], f1["desc"], 0.8, False),
                        "mutual NN": E.nn_match(f0["desc"], f1["desc"], None, True),
@@ -107,12 +106,6 @@ def main() -> None:
           f"({100 * mean[best]:.1f})")
     boot = np.random.default_rng(1).integers(0, len(pairs), (args.resamples, len(pairs)))
 
-    def delta(a: str, b: str, key: str) -> str:
-        ea, eb = np.array([r[key] for r in sets[a]]), np.array([r[key] for r in sets[b]])
-        est = E.auc(ea, [3.0])[0] - E.auc(eb, [3.0])[0]
-        bs = np.array([E.auc(ea[ix], [3.0])[0] - E.auc(eb[ix], [3.0])[0] for ix in boot])
-        return E._interval(est, bs, signed=True)
-
     print("\n| difference | " + " | ".join(label for _, label, *_ in ESTIMATORS) + " |")
     print("|---|" + "---|" * len(ESTIMATORS))
     extra = [s for s in sets if s.startswith(f"{served} @ ") and not s.endswith("correct only")]
@@ -120,7 +113,8 @@ def main() -> None:
                  ("GT", served), ("mutual NN, correct only", "mutual NN"),
                  (f"{served}, correct only", served),
                  *[(x, base) for x in extra for base in ("NN + ratio 0.8", "mutual NN")]):
-        print(f"| {a} - {b} | " + " | ".join(delta(a, b, key) for key, *_ in ESTIMATORS) + " |")
+        print(f"| {a} - {b} | " + " | ".join(E.auc_difference(sets[a], sets[b], key, boot)
+                                               for key, *_ in ESTIMATORS) + " |")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ with both chosen thresholds in its metadata (tensors unchanged). Needs the Pytho
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -29,6 +28,7 @@ import eval as E  # noqa: E402
 import rescore as R  # noqa: E402
 
 KEYS = [key for key, *_ in E.ESTIMATORS]  # RANSAC and USAC-MAGSAC, as in eval.py
+PLAIN, RESCORED = "without geometry", "with geometry (rescored)"  # the two kinds of pair
 
 
 def grid(spec: str) -> list[float]:
@@ -52,22 +52,20 @@ def write(weights: str, out: str, plain: float, rescored: float | None,
           version: str | None) -> None:
     """``weights`` with ``match_threshold`` = ``plain`` and the rescorer's threshold =
     ``rescored`` (its other parameters kept); the tensors are copied unchanged."""
-    from safetensors import safe_open
-    from safetensors.torch import save_file
+    from dataclasses import replace
 
-    with safe_open(weights, "pt") as f:
-        meta = dict(f.metadata() or {})
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    meta["match_threshold"] = f"{plain:g}"
+    from export import copy_with_metadata, file_metadata
+
+    meta = file_metadata(weights)
+    update = {"match_threshold": f"{plain:g}"}
     if rescored is not None:
         if "rescorer" not in meta:
             raise SystemExit(f"{weights} has no rescorer to set a threshold for")
-        r = json.loads(meta["rescorer"])
-        r["threshold"] = rescored
-        meta["rescorer"] = R.Rescorer.loads(json.dumps(r)).dumps()  # parsed by the reference
+        r = R.Rescorer.loads(meta["rescorer"])
+        update["rescorer"] = replace(r, threshold=rescored).dumps()
     if version:
-        meta["model_version"] = version
-    save_file(tensors, out, metadata=meta)
+        update["model_version"] = version
+    copy_with_metadata(weights, out, update)
 
 
 def main() -> None:
@@ -90,35 +88,28 @@ def main() -> None:
     from makegnn_client import Client
 
     pairs = val_pairs(args.pairs, args.n)
-    kinds = {"without geometry": {}, "with geometry (rescored)": {}}
     base: dict[str, list[dict]] = {}
     with Client(args.server, timeout=120.0) as client:
-        info = client.model_info()
-        defaults = {"without geometry": info.default_threshold,
-                    "with geometry (rescored)": info.default_rescored_threshold}
+        served = {PLAIN: E.served_matcher(client, geometry=False)}
+        info = served[PLAIN].info
+        if info.rescorer:
+            served[RESCORED] = E.served_matcher(client)
+        kinds: dict[str, dict[float, list[dict]]] = {kind: {} for kind in served}
+        defaults = {kind: round(m.threshold, 4) for kind, m in served.items()}
         if args.write:
-            from safetensors import safe_open
-            with safe_open(args.weights, "pt") as f:
-                sha = (f.metadata() or {}).get("tensors_sha256")
+            from export import file_metadata
+
+            sha = file_metadata(args.weights).get("tensors_sha256")
             if sha != info.metadata.get("tensors_sha256"):
                 raise SystemExit(f"{args.weights} is not the file the server runs (tensors_sha256)")
-        if not info.rescorer:
-            del kinds["with geometry (rescored)"]
         for p in pairs:
             f0, f1 = p["f0"], p["f1"]
-            answers = {"without geometry": client.match(
-                f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
-                threshold=0.0)}
-            if info.rescorer:
-                answers["with geometry (rescored)"] = client.match(
-                    f0["kpts"], f0["desc"], f0["size"], f1["kpts"], f1["desc"], f1["size"],
-                    threshold=0.0, sizes0=f0["kscale"], orientations0=f0["kori"],
-                    sizes1=f1["kscale"], orientations1=f1["kori"])
-                if not answers["with geometry (rescored)"].rescored:
-                    raise SystemExit("the server did not rescore a pair sent with geometry")
-            for kind, r in answers.items():
-                m0, s0 = r.matches0.astype(np.int64), r.scores0
-                for t in sorted(set(ts) | {round(defaults[kind], 4)}):
+            for kind, matcher in served.items():
+                m0, s0 = matcher(f0, f1)
+                if matcher.rescored[-1] != (kind == RESCORED):
+                    raise SystemExit(f"the server answered a pair {kind} with rescored="
+                                     f"{matcher.rescored[-1]}")
+                for t in sorted(set(ts) | {defaults[kind]}):
                     kinds[kind].setdefault(t, []).append(
                         E.homography_metrics(p, np.where(s0 > t, m0, -1)))
             for name, m0 in (("NN + ratio 0.8", E.nn_match(f0["desc"], f1["desc"], 0.8, False)),
@@ -144,26 +135,20 @@ def main() -> None:
         chosen[kind] = choose({t: v for t, v in table.items() if t in ts})
         for t, rs in sorted(table.items()):
             mark = (" (chosen)" if t == chosen[kind] else "") + (
-                " (default)" if t == round(defaults[kind], 4) else "")
+                " (default)" if t == defaults[kind] else "")
             print(row(kind, f"{t:g}{mark}", rs))
     boot = np.random.default_rng(1).integers(0, len(pairs), (args.resamples, len(pairs)))
 
-    def delta(a: list[dict], b: list[dict], key: str) -> str:
-        ea, eb = np.array([r[key] for r in a]), np.array([r[key] for r in b])
-        est = E.auc(ea, [3.0])[0] - E.auc(eb, [3.0])[0]
-        bs = np.array([E.auc(ea[ix], [3.0])[0] - E.auc(eb[ix], [3.0])[0] for ix in boot])
-        return E._interval(est, bs, signed=True)
     print("\n| difference | " + " | ".join(labels) + " |")
     print("|---|" + "---|" * len(labels))
     for kind, table in kinds.items():
-        t, d = chosen[kind], round(defaults[kind], 4)
+        t, d = chosen[kind], defaults[kind]
         for other, rs in [(f"{kind} at {d:g}", table[d])] + list(base.items()):
             print(f"| {kind} at {t:g} - {other} | "
-                  + " | ".join(delta(table[t], rs, k) for k in KEYS) + " |")
+                  + " | ".join(E.auc_difference(table[t], rs, k, boot) for k in KEYS) + " |")
     print("\nchosen: " + ", ".join(f"{k} {v:g}" for k, v in chosen.items()))
     if args.write:
-        write(args.weights, args.write, chosen["without geometry"],
-              chosen.get("with geometry (rescored)"), args.version)
+        write(args.weights, args.write, chosen[PLAIN], chosen.get(RESCORED), args.version)
         print(f"wrote {args.write}")
 
 

@@ -96,10 +96,9 @@ class Rescorer:
         if not (isinstance(cols, list) and cols and all(
                 isinstance(c, int) and 0 <= c < len(FEATURES) for c in cols)):
             raise ValueError(f"cols {cols!r}: a list of columns in 0..{len(FEATURES) - 1}")
-        names = d.pop("features", None)
-        if names is not None and list(names) != [FEATURES[c] for c in d["cols"]]:
-            raise ValueError(f"features {names} do not name columns {d['cols']} as "
-                             f"{[FEATURES[c] for c in d['cols']]}")
+        names, want = d.pop("features", None), [FEATURES[c] for c in cols]
+        if names is not None and list(names) != want:
+            raise ValueError(f"features {names} do not name columns {cols} as {want}")
         return Rescorer(**d)
 
 
@@ -142,18 +141,12 @@ def rescore_pair(rescorer: Rescorer, m0: np.ndarray, s0: np.ndarray, f0: dict,
 def attach(weights: str, rescorer_json: str, out: str, version: str | None = None) -> None:
     """Write ``weights`` with the rescorer of ``rescorer_json`` in its ``rescorer`` metadata (and
     ``model_version`` set to ``version``, if given); the tensors are copied unchanged."""
-    from safetensors import safe_open
-    from safetensors.torch import save_file
+    from export import copy_with_metadata
 
     with open(rescorer_json) as fh:
         r = Rescorer.loads(fh.read())
-    with safe_open(weights, "pt") as f:
-        meta = dict(f.metadata() or {})
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    meta["rescorer"] = r.dumps()
-    if version:
-        meta["model_version"] = version
-    save_file(tensors, out, metadata=meta)
+    copy_with_metadata(weights, out, {"rescorer": r.dumps()}
+                       | ({"model_version": version} if version else {}))
 
 
 def main() -> None:

@@ -71,8 +71,7 @@ def main() -> None:
             if both.any():
                 worst = max(worst, float(np.abs(s_ref[both] - s_srv[both]).max()))
             # eval.py's counting: precision by reprojection error, recall against the GT matches
-            gt0, _ = D.ground_truth(f0["kpts"], f1["kpts"], p["H"], f1["size"], f0["size"],
-                                    np.ones(len(f0["kpts"]), bool), np.ones(len(f1["kpts"]), bool))
+            gt0 = E.gt_matches(p)
             truth += int((gt0 >= 0).sum())
             for side, m in (("reference", m_ref), ("served", m_srv)):
                 _, _, err = E.match_errors(f0["kpts"], f1["kpts"], p["H"], m)
