@@ -281,6 +281,12 @@ def gt_matches(pair: dict) -> np.ndarray:
     return pair["gt0"]
 
 
+def mean_auc(rows: list[dict]) -> float:
+    """The mean of the RANSAC and USAC-MAGSAC AUC@3px of homography rows (``homography_metrics``
+    output): the figure pose thresholds are calibrated on."""
+    return float(np.mean([auc([r[k] for r in rows], [3.0])[0] for k in ("err", "err_magsac")]))
+
+
 def auc_difference(a: list[dict], b: list[dict], key: str, boot: np.ndarray) -> str:
     """AUC@3px of the corner errors ``key`` of rows ``a`` minus rows ``b`` (paired by pair), with
     the 95% interval over the resampled pair indices ``boot``."""

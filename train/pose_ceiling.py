@@ -98,8 +98,7 @@ def main() -> None:
     for name, rs in sets.items():
         cells = [f"{100 * E.auc([r[key] for r in rs], [3.0])[0]:.1f}" for key, *_ in ESTIMATORS]
         print(f"| {name} | {np.mean([r['matches'] for r in rs]):.0f} | " + " | ".join(cells) + " |")
-    mean = {name: np.mean([E.auc([r[key] for r in sets[name]], [3.0])[0] for key, *_ in E.ESTIMATORS[:2]])
-            for name in sets
+    mean = {name: E.mean_auc(sets[name]) for name in sets
             if name == served or (name.startswith(f"{served} @ ") and not name.endswith("only"))}
     best = max(mean, key=lambda k: (mean[k], k))
     print(f"\nhighest mean AUC@3px of RANSAC and USAC-MAGSAC among the served thresholds: {best} "

@@ -39,13 +39,9 @@ def grid(spec: str) -> list[float]:
     return [float(x) for x in spec.split(",") if x]
 
 
-def mean_auc(rows: list[dict]) -> float:
-    return float(np.mean([E.auc([r[k] for r in rows], [3.0])[0] for k in KEYS]))
-
-
 def choose(table: dict[float, list[dict]]) -> float:
     """The declared rule: the highest mean AUC@3px of the two estimators, ties to the lower."""
-    return max(table, key=lambda t: (round(mean_auc(table[t]), 12), -t))
+    return max(table, key=lambda t: (round(E.mean_auc(table[t]), 12), -t))
 
 
 def write(weights: str, out: str, plain: float, rescored: float | None,
@@ -127,7 +123,7 @@ def main() -> None:
         prec = 100 * sum(r["precision"] * r["matches"] for r in rs) / max(
             1, sum(r["matches"] for r in rs))
         return (f"| {kind} | {t} | {np.mean([r['matches'] for r in rs]):.0f} | {prec:.1f} | "
-                + " | ".join(cells) + f" | {100 * mean_auc(rs):.1f} |")
+                + " | ".join(cells) + f" | {100 * E.mean_auc(rs):.1f} |")
     for name, rs in base.items():
         print(row(name, "", rs))
     chosen = {}
